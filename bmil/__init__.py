@@ -1,0 +1,7 @@
+"""bmil: belief-module imitation learning in partially observable environments (Gangwani et al., UAI 2019)."""
+
+__version__ = "0.1.0"
+
+from bmil.envs import register_all as _register_all
+
+_register_all()

@@ -1,0 +1,79 @@
+"""Export to and import from Minari, the field's standard offline-data format (local files only).
+
+Datasets are built from episode buffers directly, so writing needs only ``minari[hdf5]``
+(not the jax-based ``DataCollector``). Set ``MINARI_DATASETS_PATH`` to choose where they live.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bmil.data.dataset import FORMAT_VERSION, DatasetError, Demonstrations, validate
+from bmil.envs import parse_task
+from bmil.utils.io import git_commit
+
+
+def default_dataset_id(task: str) -> str:
+    return f"bmil/{parse_task(task)[0].name}/expert-v0"
+
+
+def export_minari(demos: Demonstrations, dataset_id: str | None = None):
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    task = demos.metadata["task"]
+    dataset_id = dataset_id or default_dataset_id(task)
+    buffers = []
+    starts_o, starts_a = demos._obs_starts(), demos._act_starts()
+    for i, T in enumerate(demos.episode_lengths):
+        so, sa = starts_o[i], starts_a[i]
+        buffers.append(EpisodeBuffer(
+            id=i, seed=int(demos.episode_seeds[i]),
+            observations=demos.observations[so:so + T + 1], actions=demos.actions[sa:sa + T],
+            rewards=demos.rewards[sa:sa + T].astype(np.float64), terminations=demos.terminations[sa:sa + T],
+            truncations=demos.truncations[sa:sa + T], infos={}))
+    ret = demos.metadata.get("expert_return")
+    return minari.create_dataset_from_buffers(
+        dataset_id=dataset_id, buffer=buffers, env=demos.metadata["env_id"], algorithm_name=demos.metadata.get("expert_algo"),
+        author="bmil", code_permalink="bmil", ref_max_score=float(ret) if ret is not None else None,
+        ref_min_score=0.0 if ret is not None else None,
+        description=f"bmil expert demonstrations for {task} (full observation): "
+                    + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
+
+
+def import_minari(dataset_id: str, task: str | None = None) -> Demonstrations:
+    """Read a local Minari dataset of a v5 task (full observation) into the bmil format."""
+    import minari
+
+    ds = minari.load_dataset(dataset_id)
+    env_id = ds.spec.env_spec.id if ds.spec.env_spec is not None else None
+    if task is None:
+        if env_id is None:
+            raise DatasetError(f"Minari dataset {dataset_id} records no environment; pass the task explicitly")
+        task = env_id
+    spec, _ = parse_task(task)
+    obs, act, rew, term, trunc, lengths, returns, seeds = [], [], [], [], [], [], [], []
+    for ep in ds.iterate_episodes():
+        o = np.asarray(ep.observations, np.float32)
+        if o.ndim != 2:
+            raise DatasetError(f"Minari dataset {dataset_id}: episode {ep.id} has non-flat observations {o.shape}")
+        obs.append(o)
+        act.append(np.asarray(ep.actions, np.float32))
+        rew.append(np.asarray(ep.rewards, np.float32))
+        term.append(np.asarray(ep.terminations, bool))
+        trunc.append(np.asarray(ep.truncations, bool))
+        lengths.append(len(ep.actions))
+        returns.append(float(np.sum(ep.rewards)))
+        seeds.append(-1 if getattr(ep, "seed", None) is None else int(ep.seed))
+    meta = {"task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION,
+            "source": f"minari:{dataset_id}", "expert_return": float(np.mean(returns)) if returns else None,
+            "commit": git_commit()}
+    d = Demonstrations(observations=np.concatenate(obs), actions=np.concatenate(act), rewards=np.concatenate(rew),
+                       terminations=np.concatenate(term), truncations=np.concatenate(trunc),
+                       episode_lengths=np.asarray(lengths, np.int64), episode_returns=np.asarray(returns),
+                       episode_seeds=np.asarray(seeds, np.int64), metadata=meta)
+    validate(d, f"Minari dataset {dataset_id}")
+    from bmil.data.dataset import check_obs_dim
+
+    check_obs_dim(d, spec.name)
+    return d

@@ -1,0 +1,234 @@
+"""Train an expert on the *full* observation of a v5 task, resumably.
+
+The algorithm is an off-policy actor-critic from Stable-Baselines3 / sb3-contrib (TQC on
+the locomotion tasks, SAC on the pendulums), because on this 2-core CPU sample efficiency
+matters more than wall-clock speed per step (PPO stalled at "stand still" on Hopper).
+
+Checkpoints hold the model (with optimizers), the replay buffer and the counters. Each
+is written into a fresh folder which is then published by atomically rewriting the
+``LATEST`` pointer, so a run killed at any moment resumes from a consistent checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from bmil.envs import parse_task
+from bmil.utils.io import ASSETS, atomic_write, git_commit, read_json, write_json
+
+
+@dataclass
+class ExpertConfig:
+    task: str
+    algo: str = "tqc"
+    timesteps: int = 1_000_000
+    seed: int = 0
+    learning_starts: int = 10_000
+    buffer_size: int = 1_000_000
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    net_arch: list = field(default_factory=lambda: [256, 256])
+    eval_every: int = 10_000
+    eval_episodes: int = 5
+    checkpoint_minutes: float = 10.0
+    # stop once a 20-episode evaluation reaches target * (1 + margin), or stop_return if set
+    # (the pendulums' targets sit next to their maximum return, so they stop at a fixed value)
+    stop_margin: float = 0.03
+    stop_return: float | None = None
+
+    def stop_at(self, target: float) -> float:
+        return self.stop_return if self.stop_return is not None else target * (1 + self.stop_margin)
+
+
+# Per-task choices. The pendulums learn in a few thousand steps with SAC.
+DEFAULTS = {
+    "InvertedPendulum": dict(algo="sac", timesteps=30_000, learning_starts=1_000, eval_every=2_000,
+                             stop_return=1000.0),
+    "InvertedDoublePendulum": dict(algo="sac", timesteps=100_000, learning_starts=1_000,
+                                   eval_every=5_000, stop_return=9340.0),
+}
+
+
+def default_config(task: str, **overrides) -> ExpertConfig:
+    spec, view = parse_task(task)
+    if view is not None:
+        raise ValueError(f"experts train on the full observation: use {spec.name!r}, not {task!r}")
+    kw = dict(DEFAULTS.get(spec.name, {}))
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    return ExpertConfig(task=spec.name, **kw)
+
+
+def _algo_class(name: str):
+    if name == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC
+    if name == "tqc":
+        from sb3_contrib import TQC
+
+        return TQC
+    raise ValueError(f"unknown expert algorithm {name!r}; known: sac, tqc")
+
+
+def expert_dir(task: str) -> Path:
+    spec, _ = parse_task(task)
+    return ASSETS / "experts" / spec.name
+
+
+def evaluate_policy(policy, env_id: str, episodes: int, seed: int = 10_000, deterministic: bool = True):
+    """Mean and std of the true return over `episodes` seeded episodes."""
+    env = gym.make(env_id)
+    returns, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, ret, n = False, 0.0, 0
+        while not done:
+            act, _ = policy.predict(obs, deterministic=deterministic)
+            obs, r, term, trunc, _ = env.step(act)
+            ret += float(r)
+            n += 1
+            done = term or trunc
+        returns.append(ret)
+        lengths.append(n)
+    env.close()
+    return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "episodes": episodes, "length_mean": float(np.mean(lengths)), "returns": returns}
+
+
+class _Checkpointer:
+    def __init__(self, out: Path):
+        self.out = out
+
+    def latest(self) -> Path | None:
+        ptr = self.out / "LATEST"
+        if not ptr.exists():
+            return None
+        d = self.out / ptr.read_text().strip()
+        return d if d.exists() else None
+
+    def save(self, model, state: dict) -> Path:
+        name = f"ckpt-{model.num_timesteps:09d}"
+        tmp = self.out / f".{name}.partial"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        model.save(tmp / "model.zip")
+        model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        write_json(tmp / "state.json", state)
+        final = self.out / name
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        atomic_write(self.out / "LATEST", lambda p: p.write_text(name + "\n"))
+        for old in self.out.glob("ckpt-*"):
+            if old != final:
+                shutil.rmtree(old, ignore_errors=True)
+        return final
+
+
+def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progress: bool = True) -> dict:
+    """Train (or resume) an expert; returns the 20-episode evaluation of the best policy."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    torch.set_num_threads(1)  # two experts share this 2-core machine
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec, _ = parse_task(cfg.task)
+    Algo = _algo_class(cfg.algo)
+    ckpt = _Checkpointer(out)
+    state = {"config": asdict(cfg), "best_eval": -np.inf, "evals": [], "started": time.time(), "commit": git_commit()}
+    env = gym.make(spec.env_id)
+    latest = ckpt.latest() if resume else None
+    if resume and latest is None:
+        print(f"no checkpoint under {out}; starting fresh")
+    if latest is not None:
+        model = Algo.load(latest / "model.zip", env=env, device="cpu")
+        model.load_replay_buffer(latest / "replay_buffer.pkl")
+        state = read_json(latest / "state.json")
+        print(f"resumed {spec.name} from {latest.name} at {model.num_timesteps} steps")
+    else:
+        if (out / "LATEST").exists() and not resume:
+            raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+        model = Algo("MlpPolicy", env, seed=cfg.seed, learning_starts=cfg.learning_starts,
+                     buffer_size=cfg.buffer_size, batch_size=cfg.batch_size, learning_rate=cfg.learning_rate,
+                     policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
+    stop_at = cfg.stop_at(spec.expert_target)
+
+    class Loop(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.last_ckpt = time.time()
+            self.last_eval = model.num_timesteps
+            self.t0, self.s0 = time.time(), model.num_timesteps
+
+        def _on_step(self) -> bool:
+            n = self.model.num_timesteps
+            if n - self.last_eval >= cfg.eval_every:
+                self.last_eval = n
+                ev = evaluate_policy(self.model.policy, spec.env_id, cfg.eval_episodes, seed=20_000 + n)
+                sps = (n - self.s0) / max(time.time() - self.t0, 1e-9)
+                state["evals"].append({"steps": n, "return_mean": ev["return_mean"], "time": time.time()})
+                stop = False
+                if ev["return_mean"] > state["best_eval"]:
+                    state["best_eval"] = ev["return_mean"]
+                    self.model.policy.save(out / "best_policy.pt")
+                    if ev["return_mean"] >= stop_at:
+                        full = evaluate_policy(self.model.policy, spec.env_id, 20)
+                        stop = full["return_mean"] >= stop_at
+                        print(f"  20-episode check: {full['return_mean']:.0f}")
+                if progress:
+                    print(f"[{spec.name}] steps {n} eval {ev['return_mean']:.0f} best {state['best_eval']:.0f} "
+                          f"({sps:.0f} steps/s)", flush=True)
+                if stop:
+                    ckpt.save(self.model, state)
+                    return False
+            if time.time() - self.last_ckpt > cfg.checkpoint_minutes * 60:
+                ckpt.save(self.model, state)
+                self.last_ckpt = time.time()
+            return True
+
+    remaining = cfg.timesteps - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=Loop(), reset_num_timesteps=latest is None, progress_bar=False)
+        ckpt.save(model, state)
+    policy_cls = type(model.policy)
+    best = policy_cls.load(out / "best_policy.pt", device="cpu") if (out / "best_policy.pt").exists() else model.policy
+    final = evaluate_policy(best, spec.env_id, 20)
+    final.update(task=spec.name, algo=cfg.algo, train_steps=int(model.num_timesteps), seed=cfg.seed,
+                 commit=git_commit(), config=asdict(cfg))
+    write_json(out / "expert.json", final)
+    print(f"[{spec.name}] best policy: {final['return_mean']:.1f} +- {final['return_std']:.1f} over 20 episodes")
+    return final
+
+
+def ship_expert(task: str, run_dir: str | Path) -> Path:
+    """Copy a finished run's best policy and its evaluation into the package assets."""
+    run_dir = Path(run_dir)
+    dest = expert_dir(task)
+    dest.mkdir(parents=True, exist_ok=True)
+    info = read_json(run_dir / "expert.json")
+    shutil.copyfile(run_dir / "best_policy.pt", dest / "policy.pt")
+    write_json(dest / "expert.json", info)
+    return dest
+
+
+def load_expert(task: str):
+    """The shipped expert policy of a task (an SB3 policy with ``predict``)."""
+    d = expert_dir(task)
+    path = d / "policy.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"no shipped expert for {parse_task(task)[0].name} at {path}; "
+                                f"train one with `bmil expert train {parse_task(task)[0].name}` and ship it "
+                                f"with `bmil expert ship`")
+    info = read_json(d / "expert.json")
+    if info["algo"] == "tqc":
+        from sb3_contrib.tqc.policies import TQCPolicy as P
+    else:
+        from stable_baselines3.sac.policies import SACPolicy as P
+    return P.load(path, device="cpu"), info

@@ -1,0 +1,138 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bmil.data.dataset import DatasetError, load_demos, load_file, shipped_path
+
+TASK = "InvertedPendulum"
+
+
+@pytest.fixture
+def demos():
+    return load_demos(TASK)
+
+
+def test_shipped_dataset_is_consistent(demos):
+    assert demos.num_episodes == 50
+    assert demos.full_obs_dim == 4
+    eps = demos.view(f"{TASK}-P")
+    assert len(eps) == 50 and eps[0]["obs"].shape == (demos.episode_lengths[0] + 1, 2)
+    np.testing.assert_array_equal(eps[3]["obs"], demos.episodes()[3]["obs"][:, [0, 1]])
+    assert np.allclose([e["rewards"].sum() for e in eps], demos.episode_returns, atol=1e-2)
+
+
+def test_roundtrip(tmp_path, demos):
+    p = tmp_path / "d.npz"
+    demos.save(p)
+    back = load_file(p)
+    for k in ("observations", "actions", "rewards", "terminations", "truncations", "episode_lengths"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(demos, k))
+    assert back.metadata == demos.metadata
+
+
+def test_minari_roundtrip(demos):
+    from bmil.data.minari_io import export_minari, import_minari
+
+    ds = export_minari(demos, "bmil/test/expert-v0")
+    assert ds.total_episodes == 50
+    back = import_minari("bmil/test/expert-v0")
+    assert back.metadata["task"] == TASK
+    np.testing.assert_array_equal(back.observations, demos.observations)
+    np.testing.assert_array_equal(back.actions, demos.actions)
+    np.testing.assert_array_equal(back.episode_lengths, demos.episode_lengths)
+    np.testing.assert_array_equal(back.terminations, demos.terminations)
+
+
+def _write_modified(demos, path, **changes):
+    for k, v in changes.items():
+        setattr(demos, k, v)
+    demos.save(path)
+    return path
+
+
+def test_nan_names_episode_and_step(tmp_path, demos):
+    obs = demos.observations.copy()
+    starts = demos._obs_starts()
+    obs[starts[7] + 12, 1] = np.nan
+    p = _write_modified(demos, tmp_path / "nan.npz", observations=obs)
+    with pytest.raises(DatasetError, match=r"NaN or inf.*'observations' at episode 7, step 12"):
+        load_file(p)
+
+
+def test_inf_in_actions(tmp_path, demos):
+    act = demos.actions.copy()
+    act[demos._act_starts()[2] + 5] = np.inf
+    p = _write_modified(demos, tmp_path / "inf.npz", actions=act)
+    with pytest.raises(DatasetError, match=r"'actions' at episode 2, step 5"):
+        load_file(p)
+
+
+def test_truncated_file(tmp_path):
+    data = shipped_path(TASK).read_bytes()
+    p = tmp_path / "trunc.npz"
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="corrupt or truncated"):
+        load_file(p)
+
+
+def test_corrupt_file(tmp_path):
+    p = tmp_path / "junk.npz"
+    p.write_bytes(b"this is not a dataset" * 100)
+    with pytest.raises(DatasetError, match="corrupt or truncated"):
+        load_file(p)
+
+
+def test_inconsistent_lengths(tmp_path, demos):
+    p = _write_modified(demos, tmp_path / "short.npz", actions=demos.actions[:-10])
+    with pytest.raises(DatasetError, match="'actions' has .* rows but the episode lengths need"):
+        load_file(p)
+
+
+def test_wrong_observation_size_names_both(tmp_path, demos):
+    p = _write_modified(demos, tmp_path / "wide.npz",
+                        observations=np.concatenate([demos.observations, demos.observations[:, :1]], 1))
+    with pytest.raises(DatasetError, match=r"size 5 but task InvertedPendulum expects full observations of size 4"):
+        load_demos(TASK, path=p)
+
+
+def test_wrong_task(tmp_path, demos):
+    demos.metadata = dict(demos.metadata, task="Hopper")
+    p = tmp_path / "hopper.npz"
+    demos.save(p)
+    with pytest.raises(DatasetError, match="for task 'Hopper', not 'InvertedPendulum'"):
+        load_demos(TASK, path=p)
+
+
+def test_missing_file_says_how_to_make_it(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match=r"bmil demos record InvertedPendulum --episodes 50"):
+        load_demos(TASK, path=tmp_path / "nope.npz")
+    # no shipped dataset and no shipped expert: the message says how to make both
+    monkeypatch.setattr("bmil.data.dataset.ASSETS", tmp_path)
+    monkeypatch.setattr("bmil.experts.train.ASSETS", tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"bmil demos record Hopper --episodes 50.*bmil expert train Hopper"):
+        load_demos("Hopper-P")
+
+
+def test_recording_is_deterministic(tmp_path):
+    from bmil.data.record import record_demos
+
+    a = load_file(record_demos(TASK, episodes=3, seed=5, out=tmp_path / "a.npz"))
+    b = load_file(record_demos(TASK, episodes=3, seed=5, out=tmp_path / "b.npz"))
+    np.testing.assert_array_equal(a.observations, b.observations)
+    assert a.metadata["seed"] == 5 and list(a.episode_seeds) == [5, 6, 7]
+
+
+def test_cli_demos_info_json():
+    out = subprocess.run([sys.executable, "-m", "bmil.cli", "demos", "info", f"{TASK}-P", "--json"],
+                         capture_output=True, text=True, check=True).stdout
+    info = json.loads(out[out.index("{"):])
+    assert info["episodes"] == 50 and info["obs_dim"] == 2 and info["full_obs_dim"] == 4
+    assert info["return_mean"] >= 950
+
+
+def test_cli_unknown_task_is_a_clear_error():
+    r = subprocess.run([sys.executable, "-m", "bmil.cli", "demos", "info", "Hoper-P"], capture_output=True, text=True)
+    assert r.returncode == 2 and "unknown task 'Hoper-P'" in r.stderr and "Hopper-P" in r.stderr
