@@ -1,0 +1,117 @@
+"""The losses of BMIL, each a separate function (numbers refer to the paper's equations)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+# ------------------------------------------------------------------ A2C with GAE
+def gae(rewards, values, last_values, nonterminal, gamma: float, lam: float):
+    """Generalized advantage estimates over a (T, B) rollout.
+
+    ``nonterminal[t]`` is 0 where the episode ended at step t (the value after it is not
+    bootstrapped; for time-limit ends the caller folds gamma * V(final obs) into the reward).
+    Returns (advantages, returns), both (T, B).
+    """
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(T)):
+        next_v = last_values if t == T - 1 else values[t + 1]
+        delta = rewards[t] + gamma * next_v * nonterminal[t] - values[t]
+        last = delta + gamma * lam * nonterminal[t] * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def a2c_loss(log_prob, values, advantages, returns, value_coef: float, entropy=None, entropy_coef: float = 0.0):
+    """-A * log pi (Eq. 4, no advantage normalisation) + value_coef * MSE(V, returns) - entropy bonus."""
+    policy = -(advantages.detach() * log_prob).mean()
+    value = (returns.detach() - values).pow(2).mean()
+    ent = entropy.mean() if entropy is not None else torch.zeros(())
+    total = policy + value_coef * value - entropy_coef * ent
+    return total, {"policy_loss": policy.item(), "value_loss": value.item(), "entropy": float(ent)}
+
+
+# ------------------------------------------------------------------ GAIL
+def gail_reward(logits, eps: float = 1e-3):
+    """r = -log(1 - D(b, a) + eps) with D = sigmoid(logits) = P(expert) (Algorithm 1, line 6)."""
+    return -torch.log(1.0 - torch.sigmoid(logits) + eps)
+
+
+def soft_labels(n: int, low: float, high: float, generator: torch.Generator | None = None):
+    return low + (high - low) * torch.rand(n, generator=generator)
+
+
+def disc_bce(logits_agent, logits_expert, labels_agent, labels_expert):
+    """Binary cross-entropy of D (Eq. 2 with soft labels): mean over agent + mean over expert."""
+    return (F.binary_cross_entropy_with_logits(logits_agent, labels_agent)
+            + F.binary_cross_entropy_with_logits(logits_expert, labels_expert))
+
+
+def disc_accuracy(logits_agent, logits_expert):
+    return float((logits_agent < 0).float().mean()), float((logits_expert > 0).float().mean())
+
+
+def belief_imitation_loss(logits_agent, logits_expert, labels_agent, labels_expert):
+    """L^IM as a loss for the belief (Eq. 8): the belief *maximises* D's classification loss,
+    i.e. minimises the Jensen-Shannon estimate. Evaluate the logits with the belief attached and
+    D's action encoding detached; its gradient holds Eq. 9's expert term (expert streams) and
+    pathwise term (agent streams); the policy-gradient term comes through the A2C loss."""
+    return -disc_bce(logits_agent, logits_expert, labels_agent, labels_expert)
+
+
+# ------------------------------------------------------------------ belief regularizers
+def window_targets(obs: np.ndarray, act: np.ndarray, steps: np.ndarray, n: int) -> dict:
+    """Targets of the horizon-n predictions anchored at beliefs b_s, s in ``steps``, of one episode.
+
+    ``obs`` holds o_0..o_T (T+1 rows, the final observation included) and ``act`` a_0..a_{T-1}.
+      forward: inputs a_s..a_{s+n-1}, target o_{s+n}, valid when s + n <= T
+      inverse: inputs a_{s-n}..a_{s-1}, target o_{s-n}, valid when s - n >= 0
+      action:  input o_{s+n}, target a_s..a_{s+n-1}, valid when s + n <= T
+    Invalid entries are zero and masked out.
+    """
+    T = act.shape[0]
+    steps = np.asarray(steps, np.int64)
+    pad_a = np.concatenate([np.zeros((n, act.shape[1]), act.dtype), act, np.zeros((n, act.shape[1]), act.dtype)])
+    win = np.lib.stride_tricks.sliding_window_view(pad_a, n, axis=0).transpose(0, 2, 1)  # win[j] = pad_a[j:j+n]
+    fut_acts = win[steps + n]  # a_s .. a_{s+n-1}
+    past_acts = win[steps]  # a_{s-n} .. a_{s-1}
+    fwd_mask = steps + n <= T
+    inv_mask = steps - n >= 0
+    fwd_obs = obs[np.minimum(steps + n, T)] * fwd_mask[:, None]
+    inv_obs = obs[np.maximum(steps - n, 0)] * inv_mask[:, None]
+    return {"fut_acts": fut_acts, "past_acts": past_acts, "fwd_obs": fwd_obs, "inv_obs": inv_obs,
+            "fwd_mask": fwd_mask, "inv_mask": inv_mask}
+
+
+def masked_mse(pred, target, mask):
+    """Mean over output dims, then over the valid samples (0 when none is valid)."""
+    per = (pred - target).pow(2).mean(-1)
+    m = mask.float()
+    return (per * m).sum() / m.sum().clamp(min=1.0)
+
+
+def regularizer_losses(model, b, w: dict, n: int, target_fn) -> dict:
+    """Forward, inverse and action losses of horizon n for beliefs b (N, H).
+
+    ``w`` holds torch tensors of :func:`window_targets` (observations already normalized);
+    ``target_fn`` maps normalized observations to the regression target (identity, or the
+    detached encoder in encoding-space mode).
+    """
+    reg, key, out = model.reg, str(n), {}
+    if n == 1:
+        fut_code = model.belief.act_enc(w["fut_acts"][:, 0])
+        past_code = model.belief.act_enc(w["past_acts"][:, 0])
+    else:
+        fut_code = reg.fut_enc[key](w["fut_acts"]) if key in reg.fut_enc else None
+        past_code = reg.past_enc[key](w["past_acts"]) if key in reg.past_enc else None
+    if key in reg.fwd:
+        out[f"forward_{n}"] = masked_mse(reg.fwd[key](torch.cat([b, fut_code], -1)), target_fn(w["fwd_obs"]), w["fwd_mask"])
+    if key in reg.inv:
+        out[f"inverse_{n}"] = masked_mse(reg.inv[key](torch.cat([b, past_code], -1)), target_fn(w["inv_obs"]), w["inv_mask"])
+    if key in reg.act:
+        out[f"action_{n}"] = masked_mse(reg.act[key](torch.cat([b, w["fwd_obs"]], -1)), w["fut_acts"].flatten(1), w["fwd_mask"])
+    return out

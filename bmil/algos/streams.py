@@ -1,0 +1,103 @@
+"""Sequence sources: streams replaying whole expert or agent episodes, and the agent replay buffer."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from bmil.algos.losses import window_targets
+
+
+class EpisodeReplay:
+    """The most recent complete agent episodes (raw observations incl. the final one, actions)."""
+
+    def __init__(self, capacity: int):
+        self.episodes: deque = deque(maxlen=capacity)
+
+    def add(self, obs: np.ndarray, act: np.ndarray) -> None:
+        self.episodes.append((np.asarray(obs, np.float32), np.asarray(act, np.float32)))
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def state(self):
+        return {"capacity": self.episodes.maxlen, "episodes": list(self.episodes)}
+
+    def load(self, state) -> None:
+        self.episodes = deque(state["episodes"], maxlen=state["capacity"])
+
+
+class EpisodeStreams:
+    """B streams, each walking through whole episodes from their start, c steps per call.
+
+    A finished episode is replaced by one drawn at random from ``source`` (a sequence of
+    (obs, act) pairs). The belief of each stream is carried across calls by the trainer.
+    """
+
+    def __init__(self, num_streams: int, rng: np.random.Generator):
+        self.B = num_streams
+        self.rng = rng
+        self.cur: list = [None] * num_streams
+        self.pos = np.zeros(num_streams, np.int64)
+
+    def _draw(self, source):
+        return source[int(self.rng.integers(len(source)))]
+
+    def next_batch(self, source, c: int, horizons: list[int] = ()) -> dict:
+        """The next c steps of every stream as (c, B, ...) arrays, with regularizer windows."""
+        keys = ("obs", "act", "prev_act", "next_obs", "prev_obs", "first")
+        out = {k: [[None] * self.B for _ in range(c)] for k in keys}
+        win = {n: [] for n in horizons}
+        for i in range(self.B):
+            t = 0
+            while t < c:
+                if self.cur[i] is None or self.pos[i] >= len(self.cur[i][1]):
+                    self.cur[i], self.pos[i] = self._draw(source), 0
+                obs, act = self.cur[i]
+                T = len(act)
+                s0 = int(self.pos[i])
+                m = min(c - t, T - s0)
+                steps = np.arange(s0, s0 + m)
+                seg = {
+                    "obs": obs[steps], "act": act[steps], "next_obs": obs[steps + 1],
+                    "prev_act": np.where((steps > 0)[:, None], act[np.maximum(steps - 1, 0)], 0.0),
+                    "prev_obs": np.where((steps > 0)[:, None], obs[np.maximum(steps - 1, 0)], 0.0),
+                    "first": (steps == 0).astype(np.float32),
+                }
+                for j in range(m):
+                    for k in keys:
+                        out[k][t + j][i] = seg[k][j]
+                for n in horizons:
+                    win[n].append(((t, i), window_targets(obs, act, steps, n)))
+                self.pos[i] += m
+                t += m
+        batch = {k: np.asarray(v, np.float32) for k, v in out.items()}
+        for n in horizons:
+            # reassemble (c, B) ordered windows
+            full = None
+            for (t, i), w in win[n]:
+                if full is None:
+                    full = {k: np.zeros((c, self.B) + v.shape[1:], np.float32) for k, v in w.items()}
+                m = len(w["fwd_mask"])
+                for k, v in w.items():
+                    full[k][t:t + m, i] = v
+            batch[f"win{n}"] = full
+        return batch
+
+    def state(self):
+        return {"cur": self.cur, "pos": self.pos.copy()}
+
+    def load(self, state) -> None:
+        self.cur, self.pos = list(state["cur"]), np.asarray(state["pos"]).copy()
+
+
+def to_torch(batch: dict, device) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, dict):
+            out[k] = to_torch(v, device)
+        else:
+            out[k] = torch.as_tensor(v, device=device)
+    return out

@@ -1,0 +1,606 @@
+"""One trainer for BMIL and its variants: A2C with GAE on a GAIL reward, a belief module
+trained by the imitation loss and regularized by multi-step predictions (Algorithm 1).
+
+Each iteration:
+  1. roll the agent out for c steps in 24 environments (lines 3-8);
+  2. take the next c steps of 8 streams replaying expert demonstrations (line 12);
+  3. reward r = -log(1 - D + eps) from the discriminator before its update (line 6);
+  4. update D on detached beliefs (line 13);
+  5. one step of the model optimizer on A2C (line 10) + L^IM (line 14) + the 1-step
+     regularizers on the on-policy and expert streams;
+  6. an off-policy step of the regularizers (1- and k-step) on 32 replay streams (line 15-17).
+Backpropagation through time is truncated at the update: the GRU is re-run with gradients
+over the stored inputs of the last ``tbptt_updates`` windows from a detached start state.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import pickle
+import random
+import signal
+import time
+from collections import deque
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+import bmil  # noqa: F401  (registers the tasks)
+from bmil.algos import losses as L
+from bmil.algos.config import TrainConfig, paper_timesteps
+from bmil.algos.streams import EpisodeReplay, EpisodeStreams, to_torch
+from bmil.data import load_demos
+from bmil.envs import env_id, parse_task
+from bmil.nets.model import BMILModel
+from bmil.utils.io import atomic_write, git_commit, write_json
+
+CKPT = "checkpoint.pt"
+
+
+class NonFiniteError(RuntimeError):
+    pass
+
+
+class BeliefCarry:
+    """The belief state of B streams, with the stored inputs of the last K windows (TBPTT)."""
+
+    def __init__(self, B: int, H: int, K: int):
+        self.h = torch.zeros(B, H)
+        self.hist: deque = deque(maxlen=K)
+
+    def unroll(self, belief, obs, prev_act, first):
+        self.hist.append((self.h, obs, prev_act, first))
+        h0 = self.hist[0][0]
+        if len(self.hist) == 1:
+            b = belief.unroll(obs, prev_act, h0, first)
+        else:
+            b = belief.unroll(torch.cat([x[1] for x in self.hist]), torch.cat([x[2] for x in self.hist]), h0,
+                              torch.cat([x[3] for x in self.hist]))[-obs.shape[0]:]
+        self.h = b[-1].detach()
+        return b
+
+    def state(self):
+        return {"h": self.h, "hist": list(self.hist), "K": self.hist.maxlen}
+
+    def load(self, s):
+        self.h, self.hist = s["h"], deque(s["hist"], maxlen=s["K"])
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, out: str | Path):
+        self.cfg = cfg
+        self.out = Path(out)
+        r, m = cfg.rollout, cfg.model
+        if cfg.run.threads:
+            torch.set_num_threads(cfg.run.threads)
+        self.device = torch.device(cfg.run.device)
+        spec, view = parse_task(cfg.task)
+        self.env_id = env_id(cfg.task)
+        # seeding: python, numpy, torch and each environment
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.envs = SyncVectorEnv([lambda: gym.make(self.env_id) for _ in range(r.num_envs)],
+                                  autoreset_mode=AutoresetMode.SAME_STEP)
+        self.obs_dim = self.envs.single_observation_space.shape[0]
+        self.act_dim = self.envs.single_action_space.shape[0]
+        self.act_low = self.envs.single_action_space.low
+        self.act_high = self.envs.single_action_space.high
+        # demonstrations, cut to the agent's view
+        demos = load_demos(cfg.task, path=cfg.demos_path)
+        if len(demos.episode_lengths) < r.num_demos:
+            raise ValueError(f"{cfg.task}: {r.num_demos} demonstrations asked for, the dataset holds {demos.num_episodes}")
+        eps = demos.view(cfg.task, n=r.num_demos) if view is not None else demos.episodes(n=r.num_demos)
+        self.demos = [(e["obs"].astype(np.float32), e["actions"].astype(np.float32)) for e in eps]
+        self.expert_return = float(np.mean([e["return"] for e in eps]))
+        if self.demos[0][0].shape[1] != self.obs_dim:
+            raise ValueError(f"demonstrations have observations of size {self.demos[0][0].shape[1]} "
+                             f"but task {cfg.task} observes {self.obs_dim}")
+        self.model = BMILModel(m, self.obs_dim, self.act_dim).to(self.device)
+        self.model_params = self.model.model_parameters()
+        self.model_opt = torch.optim.RMSprop(self.model_params, lr=cfg.optim.lr, alpha=cfg.optim.alpha,
+                                             eps=cfg.optim.eps)
+        self.disc_opt = torch.optim.RMSprop(self.model.disc_parameters(), lr=cfg.optim.disc_lr, alpha=cfg.optim.alpha,
+                                            eps=cfg.optim.eps)
+        self.obs_rms = RunningMeanStd(shape=(self.obs_dim,))
+        self.horizons = m.horizons() if self.model.reg is not None else []
+        H = m.belief_dim
+        self.agent_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates)
+        self.expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates)
+        self.replay_carry = BeliefCarry(r.replay_streams, H, r.tbptt_updates)
+        self.disc_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates)  # GAIL-RR's own recurrent D
+        self.disc_expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates)
+        self.expert_streams = EpisodeStreams(r.num_expert_streams, self.rng)
+        self.replay_streams = EpisodeStreams(r.replay_streams, self.rng)
+        self.use_replay = self.model.reg is not None and r.replay_episodes > 0
+        self.replay = EpisodeReplay(r.replay_episodes)
+        self.steps_per_update = r.num_envs * r.rollout_len
+        self.total_updates = max(1, math.ceil(cfg.run.timesteps / self.steps_per_update))
+        self.update = 0
+        self.agent_steps = 0
+        self.episode_returns: deque = deque(maxlen=100)
+        self.episodes_done = 0
+        self.last_eval = None
+        self.evals: list = []
+        self.elapsed = 0.0
+        self._reset_envs(seed=cfg.seed * 1000)
+
+    # ------------------------------------------------------------ environment state
+    def _reset_envs(self, seed: int) -> None:
+        n = self.cfg.rollout.num_envs
+        obs, _ = self.envs.reset(seed=[seed + i for i in range(n)])
+        self.obs = obs.astype(np.float32)
+        self.obs_rms.update(self.obs)
+        self.prev_act = np.zeros((n, self.act_dim), np.float32)
+        self.prev_obs = np.zeros_like(self.obs)
+        self.first = np.ones(n, np.float32)
+        self.ep_ret = np.zeros(n)
+        self.ep_obs = [[o] for o in self.obs]
+        self.ep_act = [[] for _ in range(n)]
+        self.agent_carry.h = torch.zeros_like(self.agent_carry.h)
+        self.agent_carry.hist.clear()
+        self.disc_carry.h = torch.zeros_like(self.disc_carry.h)
+        self.disc_carry.hist.clear()
+        self.h_live = torch.zeros_like(self.agent_carry.h)
+
+    def norm(self, x: np.ndarray) -> np.ndarray:
+        c = self.cfg.rollout.obs_clip
+        return np.clip((x - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8), -c, c).astype(np.float32)
+
+    # ------------------------------------------------------------ one iteration
+    @torch.no_grad()
+    def _rollout(self) -> dict:
+        r, model = self.cfg.rollout, self.model
+        c, B = r.rollout_len, r.num_envs
+        keys = ("obs", "act", "prev_act", "first", "next_obs", "prev_obs", "true_rew", "nonterminal", "trunc_boot")
+        buf = {k: [] for k in keys}
+        truncated_any = []
+        h = self.h_live
+        for t in range(c):
+            on = self.norm(self.obs)
+            on_t = torch.as_tensor(on)
+            first_t = torch.as_tensor(self.first)
+            if model.belief is not None:
+                h = model.belief.step(on_t, torch.as_tensor(self.prev_act), h, first_t)
+            feats = model.features(h, on_t, False)
+            act = model.actor.sample(feats, generator=self.gen).numpy()
+            nxt, rew, term, trunc, info = self.envs.step(np.clip(act, self.act_low, self.act_high))
+            nxt = nxt.astype(np.float32)
+            done = term | trunc
+            real_next = nxt.copy()
+            if done.any():
+                for i in np.flatnonzero(done):
+                    real_next[i] = info["final_obs"][i]
+            buf["obs"].append(on)
+            buf["act"].append(act.astype(np.float32))
+            buf["prev_act"].append(self.prev_act.copy())
+            buf["first"].append(self.first.copy())
+            buf["next_obs"].append(real_next)
+            buf["prev_obs"].append(self.prev_obs.copy())
+            buf["true_rew"].append(rew)
+            buf["nonterminal"].append((~done).astype(np.float32))
+            truncated_any.append(trunc & ~term)
+            self.ep_ret += rew
+            for i in range(B):
+                self.ep_obs[i].append(real_next[i])
+                self.ep_act[i].append(act[i])
+            if done.any():
+                for i in np.flatnonzero(done):
+                    self.episode_returns.append(float(self.ep_ret[i]))
+                    self.episodes_done += 1
+                    if self.use_replay:
+                        self.replay.add(np.stack(self.ep_obs[i]), np.stack(self.ep_act[i]))
+                    self.ep_ret[i] = 0.0
+                    self.ep_obs[i] = [nxt[i]]
+                    self.ep_act[i] = []
+            self.prev_obs = self.obs
+            self.obs = nxt
+            self.prev_act = act.astype(np.float32)
+            self.first = done.astype(np.float32)
+            self.obs_rms.update(nxt)
+        self.agent_steps += c * B
+        # bootstrap values: V(b_c, o_c), and V at the final observation of time-limit ends
+        on = torch.as_tensor(self.norm(self.obs))
+        if model.belief is not None:
+            h_next = model.belief.step(on, torch.as_tensor(self.prev_act), h, torch.as_tensor(self.first))
+        else:
+            h_next = h
+        self.h_live = h  # b_{c-1}: the next rollout starts by stepping from it
+        last_v = model.critic(model.features(h_next, on, False)).squeeze(-1)
+        boot = np.zeros((c, B), np.float32)
+        if self.cfg.loss.bootstrap_truncation:
+            tr = np.asarray(truncated_any)
+            if tr.any():
+                # the belief after the final observation: one more step from b_t
+                for t, i in zip(*np.nonzero(tr)):
+                    fo = torch.as_tensor(self.norm(buf["next_obs"][t][i][None]))
+                    if model.belief is not None:
+                        bt = self._belief_at(buf, t, i)
+                        bf = model.belief.step(fo, torch.as_tensor(buf["act"][t][i][None]), bt, torch.zeros(1))
+                    else:
+                        bf = torch.zeros(1, 0)
+                    boot[t, i] = float(model.critic(model.features(bf, fo, False)).squeeze())
+        batch = {k: np.asarray(v, np.float32) for k, v in buf.items() if k not in ("trunc_boot",)}
+        batch["trunc_boot"] = boot
+        batch["last_v"] = last_v.numpy()
+        return batch
+
+    def _belief_at(self, buf, t, i):
+        """Recompute b_t of env i (no grad) from the window start: only needed at rare time-limit ends."""
+        m = self.model
+        h = self.agent_carry.h[i:i + 1]
+        for s in range(t + 1):
+            h = m.belief.step(torch.as_tensor(buf["obs"][s][i][None]), torch.as_tensor(buf["prev_act"][s][i][None]), h,
+                              torch.as_tensor(buf["first"][s][i][None]))
+        return h
+
+    def _onestep_windows(self, b: dict) -> dict:
+        """Horizon-1 regularizer inputs for a (c, B) batch of stream steps, flattened."""
+        f = lambda x: x.reshape(-1, *x.shape[2:])
+        return {"fut_acts": f(b["act"])[:, None], "past_acts": f(b["prev_act"])[:, None],
+                "fwd_obs": f(b["next_obs"]), "inv_obs": f(b["prev_obs"]),
+                "fwd_mask": torch.ones(f(b["first"]).shape[0], dtype=torch.bool), "inv_mask": f(b["first"]) < 0.5}
+
+    def _reg_target(self):
+        if self.cfg.model.reg_space == "encoding":
+            enc = self.model.belief.obs_enc
+            return lambda o: enc(o).detach()
+        return lambda o: o
+
+    def _normed(self, b: dict, keys=("obs", "next_obs", "prev_obs")) -> dict:
+        for k in keys:
+            if k in b:
+                b[k] = self.norm(b[k])
+        return b
+
+    def _iteration(self) -> dict:
+        cfg, model, lc = self.cfg, self.model, self.cfg.loss
+        r = cfg.rollout
+        c = r.rollout_len
+        agnostic = lc.belief_training == "agnostic"
+        roll = self._rollout()
+        # raw next/prev obs are normalized with the current statistics for the regularizers
+        roll["next_obs"] = self.norm(roll["next_obs"])
+        roll["prev_obs"] = self.norm(roll["prev_obs"]) * (1 - roll["first"][..., None])
+        ag = to_torch(roll, self.device)
+        ex_raw = self.expert_streams.next_batch(self.demos, c)
+        self.obs_rms.update(ex_raw["obs"].reshape(-1, self.obs_dim))
+        ex = to_torch(self._normed(ex_raw), self.device)
+        ex["prev_obs"] = ex["prev_obs"] * (1 - ex["first"][..., None])
+
+        # beliefs with gradient over the window
+        if model.belief is not None:
+            b_ag = self.agent_carry.unroll(model.belief, ag["obs"], ag["prev_act"], ag["first"])
+            b_ex = self.expert_carry.unroll(model.belief, ex["obs"], ex["prev_act"], ex["first"])
+        else:
+            b_ag = torch.zeros(c, r.num_envs, 0)
+            b_ex = torch.zeros(c, r.num_expert_streams, 0)
+        if model.disc_belief is not None:
+            db_ag = self.disc_carry.unroll(model.disc_belief, ag["obs"], ag["prev_act"], ag["first"])
+            db_ex = self.disc_expert_carry.unroll(model.disc_belief, ex["obs"], ex["prev_act"], ex["first"])
+        else:
+            db_ag = db_ex = None
+
+        # ---- discriminator: reward before its update, then one update on detached beliefs
+        x_ag = model.disc_features(b_ag, db_ag, ag["obs"], detach_belief=True)
+        x_ex = model.disc_features(b_ex, db_ex, ex["obs"], detach_belief=True)
+        logit_ag = model.disc(x_ag, ag["act"])
+        logit_ex = model.disc(x_ex, ex["act"])
+        with torch.no_grad():
+            reward = L.gail_reward(logit_ag, lc.reward_eps)
+        lab_ag = L.soft_labels(logit_ag.numel(), *lc.agent_label, generator=self.gen).view_as(logit_ag)
+        lab_ex = L.soft_labels(logit_ex.numel(), *lc.expert_label, generator=self.gen).view_as(logit_ex)
+        d_bce = L.disc_bce(logit_ag, logit_ex, lab_ag, lab_ex)
+        acc_ag, acc_ex = L.disc_accuracy(logit_ag.detach(), logit_ex.detach())
+        self.disc_opt.zero_grad(set_to_none=True)
+        (lc.disc_coef * d_bce).backward()
+        self.disc_opt.step()
+
+        # ---- A2C on the belief (task-aware: gradients reach the belief)
+        feats = model.features(b_ag, ag["obs"], detach_belief=agnostic)
+        values = model.critic(feats).squeeze(-1)
+        logp = model.actor.log_prob(feats, ag["act"])
+        rew = reward + lc.gamma * ag["trunc_boot"]
+        adv, ret = L.gae(rew, values.detach(), ag["last_v"], ag["nonterminal"], lc.gamma, lc.gae_lambda)
+        a2c, stats = L.a2c_loss(logp, values, adv, ret, lc.value_coef)
+        total = a2c
+        stats.update(disc_loss=d_bce.item(), disc_acc_agent=acc_ag, disc_acc_expert=acc_ex,
+                     gail_reward=reward.mean().item())
+
+        # ---- L^IM: D's loss with the belief attached (D itself frozen here)
+        if model.belief is not None and not agnostic and model.cfg.disc_reads_belief and lc.imitation_coef:
+            for p in model.disc_parameters():
+                p.requires_grad_(False)
+            la = model.disc(model.disc_features(b_ag, db_ag, ag["obs"], False), ag["act"], detach_action_encoding=True)
+            le = model.disc(model.disc_features(b_ex, db_ex, ex["obs"], False), ex["act"], detach_action_encoding=True)
+            for p in model.disc_parameters():
+                p.requires_grad_(True)
+            im = L.belief_imitation_loss(la, le, lab_ag, lab_ex)
+            total = total + lc.imitation_coef * im
+            stats["imitation_loss"] = im.item()
+
+        # ---- 1-step regularizers on on-policy and expert streams
+        if model.reg is not None and lc.onpolicy_reg and 1 in self.horizons:
+            tf = self._reg_target()
+            for name, bb, data in (("agent", b_ag, ag), ("expert", b_ex, ex)):
+                terms = L.regularizer_losses(model, bb.reshape(-1, bb.shape[-1]), self._onestep_windows(data), 1, tf)
+                for k, v in terms.items():
+                    total = total + lc.reg_coef * v
+                    stats[f"reg_{name}_{k}"] = v.item()
+        self._check_finite(total, stats)
+        self.model_opt.zero_grad(set_to_none=True)
+        total.backward()
+        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm))
+        self.model_opt.step()
+
+        # ---- off-policy regularization on replayed agent episodes
+        if self.use_replay and len(self.replay) >= r.replay_streams:
+            for _ in range(r.offpolicy_updates):
+                stats.update(self._offpolicy_update())
+        return stats
+
+    def _offpolicy_update(self) -> dict:
+        cfg, model, lc = self.cfg, self.model, self.cfg.loss
+        c = cfg.rollout.rollout_len
+        src = self.replay.episodes
+        raw = self.replay_streams.next_batch(src, c, self.horizons)
+        for n in self.horizons:
+            w = raw[f"win{n}"]
+            w["fwd_obs"] = self.norm(w["fwd_obs"]) * w["fwd_mask"][..., None]
+            w["inv_obs"] = self.norm(w["inv_obs"]) * w["inv_mask"][..., None]
+        bt = to_torch(self._normed(raw, ("obs",)), self.device)
+        b = self.replay_carry.unroll(model.belief, bt["obs"], bt["prev_act"], bt["first"]).reshape(-1, model.cfg.belief_dim)
+        tf, total, stats = self._reg_target(), 0.0, {}
+        for n in self.horizons:
+            w = {k: v.reshape(-1, *v.shape[2:]) for k, v in bt[f"win{n}"].items()}
+            w["fwd_mask"], w["inv_mask"] = w["fwd_mask"] > 0.5, w["inv_mask"] > 0.5
+            for k, v in L.regularizer_losses(model, b, w, n, tf).items():
+                total = total + lc.reg_coef * v
+                stats[f"reg_replay_{k}"] = v.item()
+        self._check_finite(total, stats)
+        self.model_opt.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm)
+        self.model_opt.step()
+        return stats
+
+    def _check_finite(self, loss, stats) -> None:
+        if not torch.isfinite(loss):
+            bad = [k for k, v in stats.items() if not np.isfinite(v)]
+            raise NonFiniteError(f"non-finite loss at update {self.update} (agent step {self.agent_steps}): "
+                                 f"{', '.join(bad) or 'total'}; the last good checkpoint in {self.out} is kept")
+
+    def _set_lr(self) -> float:
+        frac = 1.0 - self.update / self.total_updates if self.cfg.optim.linear_decay else 1.0
+        for opt, lr in ((self.model_opt, self.cfg.optim.lr), (self.disc_opt, self.cfg.optim.disc_lr)):
+            for g in opt.param_groups:
+                g["lr"] = lr * frac
+        return self.cfg.optim.lr * frac
+
+    # ------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def evaluate(self, episodes: int, deterministic: bool, seed: int = 10_000) -> dict:
+        """True task return of `episodes` separate seeded episodes (run side by side)."""
+        return evaluate_model(self.model, self.env_id, self.obs_rms, self.cfg.rollout.obs_clip, episodes,
+                              deterministic, seed)
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "config": self.cfg.to_dict(), "model": self.model.state_dict(), "model_opt": self.model_opt.state_dict(),
+            "disc_opt": self.disc_opt.state_dict(),
+            "obs_rms": {"mean": self.obs_rms.mean, "var": self.obs_rms.var, "count": self.obs_rms.count},
+            "replay": self.replay.state(), "replay_streams": self.replay_streams.state(),
+            "expert_streams": self.expert_streams.state(),
+            "carry": {k: getattr(self, k).state() for k in ("expert_carry", "replay_carry", "disc_expert_carry")},
+            "rng": {"numpy": self.rng.bit_generator.state, "torch_gen": self.gen.get_state(),
+                    "torch": torch.get_rng_state(), "python": random.getstate(), "np_global": np.random.get_state()},
+            "counters": {"update": self.update, "agent_steps": self.agent_steps, "episodes_done": self.episodes_done,
+                         "elapsed": self.elapsed},
+            "episode_returns": list(self.episode_returns), "evals": self.evals, "commit": git_commit(),
+        }
+
+    def save_checkpoint(self) -> None:
+        state = self.state_dict()
+        atomic_write(self.out / CKPT, lambda p: torch.save(state, p, pickle_protocol=pickle.HIGHEST_PROTOCOL))
+
+    def load_checkpoint(self, path: Path) -> None:
+        s = torch.load(path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(s["model"])
+        self.model_opt.load_state_dict(s["model_opt"])
+        self.disc_opt.load_state_dict(s["disc_opt"])
+        self.obs_rms.mean, self.obs_rms.var, self.obs_rms.count = (s["obs_rms"][k] for k in ("mean", "var", "count"))
+        self.replay.load(s["replay"])
+        self.replay_streams.load(s["replay_streams"])
+        self.expert_streams.load(s["expert_streams"])
+        for k, v in s["carry"].items():
+            getattr(self, k).load(v)
+        self.rng.bit_generator.state = s["rng"]["numpy"]
+        self.gen.set_state(s["rng"]["torch_gen"])
+        torch.set_rng_state(s["rng"]["torch"])
+        random.setstate(s["rng"]["python"])
+        np.random.set_state(s["rng"]["np_global"])
+        cnt = s["counters"]
+        self.update, self.agent_steps, self.episodes_done, self.elapsed = (cnt[k] for k in ("update", "agent_steps", "episodes_done", "elapsed"))
+        self.episode_returns = deque(s["episode_returns"], maxlen=100)
+        self.evals = s["evals"]
+        # Environments cannot be checkpointed mid-episode: they restart, seeded from the update count.
+        self._reset_envs(seed=self.cfg.seed * 1000 + 7919 * self.update)
+
+    # ------------------------------------------------------------ the loop
+    def train(self, resume: bool = False) -> dict:
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        run = self.cfg.run
+        self.out.mkdir(parents=True, exist_ok=True)
+        ck = self.out / CKPT
+        if ck.exists() and not resume:
+            raise FileExistsError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
+        if resume and ck.exists():
+            self.load_checkpoint(ck)
+            print(f"resumed from {ck} at agent step {self.agent_steps} (update {self.update})")
+        write_json(self.out / "config.json", {"config": self.cfg.to_dict(), "commit": git_commit()})
+        writer = SummaryWriter(str(self.out / "tb"))
+        csv_path = self.out / "metrics.csv"
+        fields = None
+        if csv_path.exists():
+            with open(csv_path) as f:
+                rows = list(csv.DictReader(f))
+            fields = list(rows[0].keys()) if rows else None
+            # drop rows logged after the checkpoint (they will be logged again)
+            kept = [row for row in rows if int(row["update"]) <= self.update]
+            with open(csv_path, "w", newline="") as f:
+                if fields:
+                    w = csv.DictWriter(f, fields)
+                    w.writeheader()
+                    w.writerows(kept)
+        last_ckpt = time.time()
+        t_start, steps_start = time.time(), self.agent_steps
+        next_eval = (self.agent_steps // run.eval_every + 1) * run.eval_every if run.eval_every else None
+        bar = tqdm(total=run.timesteps, initial=self.agent_steps, unit="step", disable=not run.progress,
+                   dynamic_ncols=True, smoothing=0.05)
+        stop = {"now": False}
+        old = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+        try:
+            while self.agent_steps < run.timesteps and not stop["now"]:
+                lr = self._set_lr()
+                t0 = time.time()
+                stats = self._iteration()
+                self.update += 1
+                self.elapsed += time.time() - t0
+                bar.update(self.steps_per_update)
+                if self.update % run.log_every == 0:
+                    sps = (self.agent_steps - steps_start) / max(time.time() - t_start, 1e-9)
+                    ret = float(np.mean(list(self.episode_returns)[-10:])) if self.episode_returns else float("nan")
+                    row = {"update": self.update, "agent_steps": self.agent_steps,
+                           "paper_timesteps": paper_timesteps(self.agent_steps, self.cfg), "lr": lr,
+                           "train_return": ret, "episodes": self.episodes_done, "steps_per_s": sps,
+                           "replay_episodes": len(self.replay), **stats}
+                    if fields is None:
+                        fields = list(row.keys()) + ["eval_return_stochastic", "eval_return_deterministic"]
+                        with open(csv_path, "w", newline="") as f:
+                            csv.DictWriter(f, fields).writeheader()
+                    row.setdefault("eval_return_stochastic", "")
+                    row.setdefault("eval_return_deterministic", "")
+                    if next_eval is not None and self.agent_steps >= next_eval:
+                        ev = self._eval_and_record()
+                        row["eval_return_stochastic"] = ev["stochastic"]["return_mean"]
+                        row["eval_return_deterministic"] = ev["deterministic"]["return_mean"]
+                        next_eval += run.eval_every
+                    with open(csv_path, "a", newline="") as f:
+                        csv.DictWriter(f, fields, extrasaction="ignore").writerow(row)
+                    for k, v in row.items():
+                        if isinstance(v, (int, float)) and k != "update" and np.isfinite(v):
+                            writer.add_scalar(k, v, self.agent_steps)
+                    bar.set_postfix(ret=f"{ret:.0f}", sps=f"{sps:.0f}", D=f"{stats['disc_acc_agent']:.2f}/{stats['disc_acc_expert']:.2f}")
+                    self._check_params()
+                if time.time() - last_ckpt > run.checkpoint_minutes * 60:
+                    self.save_checkpoint()
+                    last_ckpt = time.time()
+        finally:
+            signal.signal(signal.SIGTERM, old)
+            bar.close()
+        self.save_checkpoint()
+        if stop["now"]:
+            print(f"stopped by SIGTERM at agent step {self.agent_steps}; resume with --resume")
+            writer.close()
+            return {}
+        summary = self.finish()
+        writer.close()
+        return summary
+
+    def _eval_and_record(self) -> dict:
+        run = self.cfg.run
+        ev = {"agent_steps": self.agent_steps,
+              "stochastic": self.evaluate(run.eval_episodes, deterministic=False),
+              "deterministic": self.evaluate(run.eval_episodes, deterministic=True)}
+        self.evals.append(ev)
+        return ev
+
+    def _check_params(self) -> None:
+        for name, p in self.model.named_parameters():
+            if not torch.isfinite(p).all():
+                raise NonFiniteError(f"non-finite parameter {name} at update {self.update}; "
+                                     f"the last good checkpoint in {self.out} is kept")
+
+    def finish(self) -> dict:
+        """Final evaluation, final weights and summary.json."""
+        ev = self._eval_and_record()
+        save_policy(self.out / "model.pt", self)
+        recent = list(self.episode_returns)[-10:]
+        summary = {
+            "algo": self.cfg.algo, "task": self.cfg.task, "seed": self.cfg.seed, "agent_steps": self.agent_steps,
+            "paper_timesteps": paper_timesteps(self.agent_steps, self.cfg),
+            "final_return_mean": ev["stochastic"]["return_mean"], "final_return_std": ev["stochastic"]["return_std"],
+            "final_return_deterministic_mean": ev["deterministic"]["return_mean"],
+            "final_return_deterministic_std": ev["deterministic"]["return_std"],
+            "eval_episodes": self.cfg.run.eval_episodes, "eval_seed": 10_000,
+            "train_return_last10": float(np.mean(recent)) if recent else None,
+            "expert_return": self.expert_return, "train_seconds": self.elapsed,
+            "agent_steps_per_s": self.agent_steps / max(self.elapsed, 1e-9),
+            "commit": git_commit(), "config": self.cfg.to_dict(), "evals": self.evals,
+        }
+        write_json(self.out / "summary.json", summary)
+        print(f"final return ({self.cfg.run.eval_episodes} episodes): stochastic {summary['final_return_mean']:.1f} "
+              f"+- {summary['final_return_std']:.1f}, deterministic {summary['final_return_deterministic_mean']:.1f} "
+              f"(expert {self.expert_return:.1f})")
+        return summary
+
+
+def save_policy(path: Path, tr: Trainer) -> None:
+    """The final weights and what evaluation needs (no optimizer, no replay)."""
+    state = {"config": tr.cfg.to_dict(), "model": tr.model.state_dict(), "obs_dim": tr.obs_dim, "act_dim": tr.act_dim,
+             "obs_rms": {"mean": tr.obs_rms.mean, "var": tr.obs_rms.var, "count": tr.obs_rms.count}}
+    atomic_write(path, lambda p: torch.save(state, p))
+
+
+def load_policy(path: str | Path):
+    s = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = TrainConfig.from_dict(s["config"])
+    model = BMILModel(cfg.model, s["obs_dim"], s["act_dim"])
+    model.load_state_dict(s["model"])
+    rms = RunningMeanStd(shape=(s["obs_dim"],))
+    rms.mean, rms.var, rms.count = s["obs_rms"]["mean"], s["obs_rms"]["var"], s["obs_rms"]["count"]
+    return cfg, model, rms
+
+
+@torch.no_grad()
+def evaluate_model(model, env_name: str, obs_rms, obs_clip: float, episodes: int, deterministic: bool,
+                   seed: int = 10_000) -> dict:
+    envs = [gym.make(env_name) for _ in range(episodes)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    act_dim = envs[0].action_space.shape[0]
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    h = torch.zeros(episodes, model.cfg.belief_dim)
+    prev = torch.zeros(episodes, act_dim)
+    first = torch.ones(episodes)
+    rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
+    active = np.ones(episodes, bool)
+    gen = torch.Generator().manual_seed(seed)
+    while active.any():
+        on = torch.as_tensor(np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -obs_clip, obs_clip).astype(np.float32))
+        if model.belief is not None:
+            h = model.belief.step(on, prev, h, first)
+        a = model.actor.sample(model.features(h, on, False), deterministic=deterministic, generator=gen)
+        an = a.numpy()
+        for i in np.flatnonzero(active):
+            o, r, term, trunc, _ = envs[i].step(np.clip(an[i], low, high))
+            obs[i] = o
+            rets[i] += r
+            lens[i] += 1
+            if term or trunc:
+                active[i] = False
+        prev, first = a, torch.zeros(episodes)
+    for e in envs:
+        e.close()
+    return {"return_mean": float(rets.mean()), "return_std": float(rets.std()), "episodes": episodes,
+            "length_mean": float(lens.mean()), "returns": rets.tolist()}

@@ -1,0 +1,1 @@
+"""Networks: encoders, the GRU belief, actor, critic, discriminator and the belief regularizers."""

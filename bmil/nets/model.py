@@ -1,0 +1,179 @@
+"""The BMIL model: belief module, actor, critic, discriminator and the belief regularizers.
+
+Which network reads what is set by :class:`bmil.algos.config.ModelConfig`, so the paper's
+baselines (GAIL, GAIL-RF, GAIL-RR, ...) are the same classes configured differently.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from bmil.nets.common import ActionSequenceEncoder, gaussian_log_prob, init_weights, mlp
+
+
+class Belief(nn.Module):
+    """b_t = GRU([enc(o_t), enc(a_{t-1})], b_{t-1}); a_{t-1} is detached; zeroed at episode starts."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, obs_enc: tuple[int, ...] = (64, 64),
+                 act_enc: int = 64):
+        super().__init__()
+        self.obs_enc = mlp(obs_dim, obs_enc)
+        self.act_enc = mlp(act_dim, (act_enc,))
+        self.cell = nn.GRUCell(obs_enc[-1] + act_enc, hidden)
+        self.hidden = hidden
+
+    def step(self, obs: torch.Tensor, prev_act: torch.Tensor, h: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+        """One step. ``first`` (B,) is 1 where a new episode starts: belief and previous action are zeroed."""
+        keep = (1.0 - first).unsqueeze(-1)
+        x = torch.cat([self.obs_enc(obs), self.act_enc(prev_act.detach() * keep)], -1)
+        return self.cell(x, h * keep)
+
+    def unroll(self, obs, prev_act, h0, first):
+        """Run over (T, B, ...) inputs from the start state h0; returns beliefs (T, B, H)."""
+        out, h = [], h0
+        for t in range(obs.shape[0]):
+            h = self.step(obs[t], prev_act[t], h, first[t])
+            out.append(h)
+        return torch.stack(out)
+
+
+class Actor(nn.Module):
+    """Diagonal Gaussian with a state-independent learned log-std; actions are not squashed."""
+
+    def __init__(self, in_dim: int, act_dim: int, hidden=(64, 64), log_std_init: float = 0.0, mean_gain: float = 0.01):
+        super().__init__()
+        self.body = mlp(in_dim, hidden)
+        self.mean = nn.Linear(hidden[-1], act_dim)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
+        self._mean_gain = mean_gain
+
+    def reset_parameters(self) -> None:
+        with torch.no_grad():
+            self.mean.weight.mul_(self._mean_gain)  # small initial actions (after the orthogonal init)
+
+    def forward(self, x):
+        return self.mean(self.body(x)), self.log_std.expand(x.shape[:-1] + self.log_std.shape)
+
+    def log_prob(self, x, a):
+        mean, log_std = self(x)
+        return gaussian_log_prob(mean, log_std, a)
+
+    def sample(self, x, deterministic: bool = False, generator: torch.Generator | None = None):
+        mean, log_std = self(x)
+        if deterministic:
+            return mean
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        return mean + log_std.exp() * noise
+
+
+class Discriminator(nn.Module):
+    """D(x, a) = P(expert): its own action encoder, then an MLP on [x, enc(a)] with a sigmoid.
+
+    Returns logits; the sigmoid is applied in the losses (numerically safer, same function).
+    """
+
+    def __init__(self, in_dim: int, act_dim: int, hidden=(64, 64), act_enc: int = 64):
+        super().__init__()
+        self.act_enc = mlp(act_dim, (act_enc,))
+        self.body = mlp(in_dim + act_enc, hidden, 1)
+
+    def forward(self, x, a, detach_action_encoding: bool = False):
+        ea = self.act_enc(a)
+        if detach_action_encoding:
+            ea = ea.detach()
+        return self.body(torch.cat([x, ea], -1)).squeeze(-1)
+
+
+class Regularizers(nn.Module):
+    """Decoders of the forward, inverse and action predictions for every horizon.
+
+    For an anchor belief b_s and a horizon n:
+      forward  (b_s, A(a_s .. a_{s+n-1}))   -> o_{s+n}
+      inverse  (b_s, A(a_{s-n} .. a_{s-1})) -> o_{s-n}
+      action   (b_s, o_{s+n})               -> (a_s .. a_{s+n-1})
+    A is the belief's action encoder when n = 1 and a convolutional sequence encoder
+    (one for the future, one for the past) otherwise. Targets are normalized observations,
+    or encoder outputs in encoding-space mode.
+    """
+
+    def __init__(self, belief_dim: int, obs_dim: int, act_dim: int, horizons: list[int], target_dim: int,
+                 hidden=(64, 64), code_dim: int = 64, conv_filters=(5, 5), conv_kernel: int = 3,
+                 terms=("forward", "inverse", "action")):
+        super().__init__()
+        self.horizons = list(horizons)
+        self.terms = tuple(terms)
+        self.fwd, self.inv, self.act = nn.ModuleDict(), nn.ModuleDict(), nn.ModuleDict()
+        self.fut_enc, self.past_enc = nn.ModuleDict(), nn.ModuleDict()
+        for n in self.horizons:
+            key = str(n)
+            if n > 1:
+                self.fut_enc[key] = ActionSequenceEncoder(n, act_dim, conv_filters, conv_kernel, code_dim)
+                self.past_enc[key] = ActionSequenceEncoder(n, act_dim, conv_filters, conv_kernel, code_dim)
+            if "forward" in terms:
+                self.fwd[key] = mlp(belief_dim + code_dim, hidden, target_dim)
+            if "inverse" in terms:
+                self.inv[key] = mlp(belief_dim + code_dim, hidden, target_dim)
+            if "action" in terms:
+                self.act[key] = mlp(belief_dim + obs_dim, hidden, n * act_dim)
+
+
+class BMILModel(nn.Module):
+    """All networks of one agent, built from a ModelConfig."""
+
+    def __init__(self, cfg, obs_dim: int, act_dim: int, stack_dim: int | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        # input of the feed-forward parts when there is no belief (obs or a stack of obs)
+        ff_dim = stack_dim or obs_dim
+        self.belief = Belief(obs_dim, act_dim, cfg.belief_dim, tuple(cfg.obs_encoder), cfg.act_encoder) if cfg.belief else None
+        bdim = cfg.belief_dim if cfg.belief else 0
+        pol_in = (bdim if cfg.policy_reads_belief else 0) + (ff_dim if cfg.policy_reads_obs else 0)
+        self.actor = Actor(pol_in, act_dim, tuple(cfg.hidden), cfg.log_std_init, cfg.mean_init_gain)
+        self.critic = mlp(pol_in, tuple(cfg.hidden), 1)
+        # the discriminator's own recurrent encoder (GAIL-RR), not shared with the policy
+        self.disc_belief = (Belief(obs_dim, act_dim, cfg.belief_dim, tuple(cfg.obs_encoder), cfg.act_encoder)
+                            if cfg.disc_recurrent else None)
+        disc_b = bdim if cfg.disc_reads_belief else (cfg.belief_dim if cfg.disc_recurrent else 0)
+        d_in = disc_b + (ff_dim if cfg.disc_reads_obs else 0)
+        self.disc = Discriminator(d_in, act_dim, tuple(cfg.hidden), cfg.act_encoder)
+        self.reg = None
+        if cfg.belief and cfg.reg_terms:
+            target_dim = cfg.obs_encoder[-1] if cfg.reg_space == "encoding" else obs_dim
+            self.reg = Regularizers(bdim, obs_dim, act_dim, horizons=cfg.horizons(), target_dim=target_dim,
+                                    hidden=tuple(cfg.reg_hidden), code_dim=cfg.act_encoder,
+                                    conv_filters=tuple(cfg.conv_filters), conv_kernel=cfg.conv_kernel,
+                                    terms=tuple(cfg.reg_terms))
+        init_weights(self)
+        self.actor.reset_parameters()
+
+    # parameter groups: the discriminator has its own optimizer
+    def disc_parameters(self):
+        ps = list(self.disc.parameters())
+        if self.disc_belief is not None:
+            ps += list(self.disc_belief.parameters())
+        return ps
+
+    def model_parameters(self):
+        d = {id(p) for p in self.disc_parameters()}
+        return [p for p in self.parameters() if id(p) not in d]
+
+    def features(self, b, obs_in, detach_belief: bool):
+        """Input of actor and critic: [b_t, o_t] by default."""
+        parts = []
+        if self.cfg.policy_reads_belief:
+            parts.append(b.detach() if detach_belief else b)
+        if self.cfg.policy_reads_obs:
+            parts.append(obs_in)
+        return torch.cat(parts, -1)
+
+    def disc_features(self, b, db, obs_in, detach_belief: bool):
+        parts = []
+        if self.cfg.disc_reads_belief:
+            parts.append(b.detach() if detach_belief else b)
+        if self.cfg.disc_recurrent:
+            parts.append(db)
+        if self.cfg.disc_reads_obs:
+            parts.append(obs_in)
+        return torch.cat(parts, -1)

@@ -1,0 +1,195 @@
+import numpy as np
+import pytest
+import torch
+
+from bmil.algos import losses as L
+from bmil.algos.config import ModelConfig
+from bmil.nets.model import BMILModel
+
+OBS, ACT = 3, 2
+
+
+def make_model(**kw):
+    torch.manual_seed(0)
+    return BMILModel(ModelConfig(**kw), OBS, ACT)
+
+
+def test_shapes():
+    m = make_model()
+    T, B = 5, 4
+    obs, act = torch.randn(T, B, OBS), torch.randn(T, B, ACT)
+    b = m.belief.unroll(obs, act, torch.zeros(B, 256), torch.zeros(T, B))
+    assert b.shape == (T, B, 256)
+    f = m.features(b, obs, False)
+    assert f.shape == (T, B, 256 + OBS)
+    mean, log_std = m.actor(f)
+    assert mean.shape == (T, B, ACT) and log_std.shape == (T, B, ACT)
+    assert m.critic(f).shape == (T, B, 1)
+    assert m.disc(m.disc_features(b, None, obs, True), act).shape == (T, B)
+    # paper-text variant: policy and D read only the belief
+    m2 = make_model(policy_reads_obs=False, disc_reads_obs=False)
+    assert m2.actor.body[0].in_features == 256 and m2.disc.body[0].in_features == 256 + 64
+    # the regularizer decoders of k = {1, 5} with the original windows (n = 1 and 6)
+    assert set(m.reg.fwd) == {"1", "6"} and m.reg.act["6"][-1].out_features == 6 * ACT
+    assert set(make_model(window="paper").reg.fwd) == {"1", "5"}
+
+
+def test_mean_init_is_small():
+    m = make_model()
+    assert m.actor.mean.weight.abs().max() < 0.05
+    assert torch.all(m.actor.log_std == 0)
+
+
+def _hand_sequence(T=9):
+    obs = np.arange(T + 1, dtype=np.float32)[:, None] * np.array([[1, 10, 100]], np.float32)  # o_t = t*(1,10,100)
+    act = (1000 + np.arange(T, dtype=np.float32))[:, None] * np.array([[1, -1]], np.float32)  # a_t = (1000+t)*(1,-1)
+    return obs, act
+
+
+@pytest.mark.parametrize("window", ["original", "paper"])
+def test_kstep_windows_against_hand_built_sequence(window):
+    k, T = 3, 9
+    obs, act = _hand_sequence(T)
+    n = ModelConfig(window=window, ks=[1, k]).horizons()[1]
+    assert n == (k + 1 if window == "original" else k)
+    o = lambda t: obs[t]
+    a = lambda t: act[t]
+    for t in range(T):
+        if window == "original":
+            # REFERENCE.md: forward (b_{t-1}, a_{t-1..t+k-1}) -> o_{t+k}; inverse (b_t, a_{t-1..t-k-1}) -> o_{t-k-1};
+            # action (b_{t-1}, o_{t+k}) -> a_{t-1..t+k-1}
+            s_f, fut, tgt_f = t - 1, range(t - 1, t + k), t + k
+            s_i, past, tgt_i = t, range(t - k - 1, t), t - k - 1
+        else:
+            # paper: forward g(b_t, a_{t:t+k-1}) -> o_{t+k}; inverse g(b_t, a_{t-k:t-1}) -> o_{t-k}
+            s_f, fut, tgt_f = t, range(t, t + k), t + k
+            s_i, past, tgt_i = t, range(t - k, t), t - k
+        fut = [a(j) for j in fut if 0 <= j < T]
+        past = [a(j) for j in past if 0 <= j < T]
+        if s_f >= 0 and tgt_f <= T:
+            w = L.window_targets(obs, act, np.array([s_f]), n)
+            assert w["fwd_mask"][0]
+            np.testing.assert_array_equal(w["fut_acts"][0], np.stack(fut))
+            np.testing.assert_array_equal(w["fwd_obs"][0], o(tgt_f))
+        if tgt_i >= 0:
+            w = L.window_targets(obs, act, np.array([s_i]), n)
+            assert w["inv_mask"][0]
+            np.testing.assert_array_equal(w["past_acts"][0], np.stack(past))
+            np.testing.assert_array_equal(w["inv_obs"][0], o(tgt_i))
+
+
+def test_windows_masked_past_episode_ends():
+    obs, act = _hand_sequence(9)
+    w = L.window_targets(obs, act, np.arange(9), 6)
+    np.testing.assert_array_equal(w["fwd_mask"], np.arange(9) + 6 <= 9)
+    np.testing.assert_array_equal(w["inv_mask"], np.arange(9) >= 6)
+    assert (w["fwd_obs"][~w["fwd_mask"]] == 0).all()
+
+
+def test_masked_mse_ignores_invalid():
+    pred, tgt = torch.zeros(3, 2), torch.tensor([[1.0, 1.0], [100.0, 100.0], [1.0, 1.0]])
+    assert L.masked_mse(pred, tgt, torch.tensor([True, False, True])).item() == pytest.approx(1.0)
+
+
+def test_gae_matches_hand_computation():
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [0.5], [0.5]])
+    nt = torch.tensor([[1.0], [0.0], [1.0]])  # episode ends after step 1
+    last = torch.tensor([2.0])
+    g, lam = 0.9, 0.8
+    d2 = 3 + g * 2.0 - 0.5
+    d1 = 2 - 0.5
+    d0 = 1 + g * 0.5 - 0.5
+    a1 = d1
+    a0 = d0 + g * lam * a1
+    adv, ret = L.gae(r, v, last, nt, g, lam)
+    np.testing.assert_allclose(adv.squeeze(-1).numpy(), [a0, a1, d2], rtol=1e-6)
+    np.testing.assert_allclose(ret.numpy(), (adv + v).numpy())
+
+
+def test_gail_reward_and_disc_loss():
+    logits = torch.tensor([-20.0, 0.0, 20.0])
+    r = L.gail_reward(logits)
+    np.testing.assert_allclose(r.numpy(), [-np.log(1 + 1e-3), -np.log(0.5 + 1e-3), -np.log(1e-3)], rtol=1e-4)
+    la, le = torch.tensor([-5.0, -5.0]), torch.tensor([5.0, 5.0])
+    good = L.disc_bce(la, le, torch.zeros(2), torch.ones(2))
+    bad = L.disc_bce(le, la, torch.zeros(2), torch.ones(2))
+    assert good < 0.02 < bad
+    assert L.belief_imitation_loss(la, le, torch.zeros(2), torch.ones(2)) == -good
+
+
+def _imitation_grad(detach_belief: bool):
+    m = make_model()
+    T, B = 4, 3
+    obs, act = torch.randn(T, B, OBS), torch.randn(T, B, ACT)
+    b = m.belief.unroll(obs, act, torch.zeros(B, 256), torch.zeros(T, B))
+    x = m.disc_features(b, None, obs, detach_belief=detach_belief)
+    logits = m.disc(x, act, detach_action_encoding=True)
+    im = L.belief_imitation_loss(logits[:2].flatten(), logits[2:].flatten(), torch.zeros(2 * B), torch.ones(2 * B))
+    im.backward()
+    return m
+
+
+def test_imitation_loss_reaches_belief_only_when_attached():
+    m = _imitation_grad(detach_belief=False)
+    assert m.belief.cell.weight_ih.grad is not None and m.belief.cell.weight_ih.grad.abs().sum() > 0
+    assert m.belief.obs_enc[0].weight.grad.abs().sum() > 0
+    assert m.disc.act_enc[0].weight.grad is None  # the action encoding is detached
+    m = _imitation_grad(detach_belief=True)
+    assert m.belief.cell.weight_ih.grad is None
+
+
+def test_regularizer_gradients_reach_belief():
+    m = make_model()
+    T, B = 14, 2
+    obs_np, act_np = _hand_sequence(T)
+    obs_np = obs_np / 100
+    act_np = act_np / 1000
+    o = torch.as_tensor(obs_np[:T])[:, None].expand(T, B, OBS)
+    a = torch.as_tensor(act_np)[:, None].expand(T, B, ACT)
+    prev = torch.cat([torch.zeros(1, B, ACT), a[:-1]])
+    first = torch.zeros(T, B)
+    first[0] = 1
+    b = m.belief.unroll(o, prev, torch.zeros(B, 256), first)[:, 0]
+    for n in m.cfg.horizons():
+        w = {k: torch.as_tensor(v) for k, v in L.window_targets(obs_np, act_np, np.arange(T), n).items()}
+        w["fwd_obs"], w["inv_obs"] = w["fwd_obs"].float(), w["inv_obs"].float()
+        m.zero_grad()
+        terms = L.regularizer_losses(m, b, w, n, lambda x: x)
+        assert set(terms) == {f"forward_{n}", f"inverse_{n}", f"action_{n}"}
+        for name, v in terms.items():
+            m.zero_grad()
+            v.backward(retain_graph=True)
+            assert m.belief.cell.weight_ih.grad.abs().sum() > 0, name
+            assert m.belief.obs_enc[0].weight.grad.abs().sum() > 0, name
+
+
+def test_belief_resets_at_episode_start():
+    m = make_model()
+    obs, prev = torch.randn(2, OBS), torch.randn(2, ACT)
+    h = torch.randn(2, 256)
+    reset = m.belief.step(obs, prev, h, torch.ones(2))
+    fresh = m.belief.step(obs, torch.zeros(2, ACT), torch.zeros(2, 256), torch.zeros(2))
+    torch.testing.assert_close(reset, fresh)
+    carried = m.belief.step(obs, prev, h, torch.zeros(2))
+    assert not torch.allclose(carried, reset)
+    # the reset also cuts the gradient to the previous belief
+    h.requires_grad_(True)
+    m.belief.step(obs, prev, h, torch.ones(2)).sum().backward()
+    assert h.grad.abs().sum() == 0
+
+
+def test_streams_flag_episode_starts():
+    from bmil.algos.streams import EpisodeStreams
+
+    obs, act = _hand_sequence(3)  # episodes of 3 steps
+    s = EpisodeStreams(2, np.random.default_rng(0))
+    b1 = s.next_batch([(obs, act)], 5, horizons=[1, 6])
+    # steps 0,1,2 of one episode then 0,1 of the next
+    np.testing.assert_array_equal(b1["first"][:, 0], [1, 0, 0, 1, 0])
+    np.testing.assert_array_equal(b1["obs"][:, 0, 0], [0, 1, 2, 0, 1])
+    np.testing.assert_array_equal(b1["next_obs"][:, 0, 0], [1, 2, 3, 1, 2])
+    np.testing.assert_array_equal(b1["prev_act"][:, 0, 0], [0, 1000, 1001, 0, 1000])
+    assert b1["win6"]["fwd_mask"].sum() == 0  # a 6-step window never fits in 3 steps
+    b2 = s.next_batch([(obs, act)], 2)
+    np.testing.assert_array_equal(b2["obs"][:, 0, 0], [2, 0])

@@ -1,0 +1,139 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from bmil.algos.presets import make_config, override
+from bmil.algos.trainer import NonFiniteError, Trainer
+
+TASK = "InvertedPendulum-P"
+
+
+def small_config(algo="bmil", seed=0, **sets):
+    cfg = make_config(algo, TASK, seed, progress=False, eval_every=0, eval_episodes=2)
+    override(cfg, ["rollout.num_envs=4", "rollout.num_expert_streams=2", "rollout.replay_streams=2",
+                   "rollout.num_demos=5"] + [f"{k}={v}" for k, v in sets.items()])
+    cfg.run.timesteps = 4 * 5 * 40
+    return cfg
+
+
+def params(model, part):
+    return [p.detach().clone() for p in getattr(model, part).parameters()]
+
+
+def changed(before, model, part):
+    return any(not torch.equal(a, b) for a, b in zip(before, getattr(model, part).parameters()))
+
+
+def test_same_seed_same_first_updates(tmp_path):
+    a, b = Trainer(small_config(), tmp_path / "a"), Trainer(small_config(), tmp_path / "b")
+    c = Trainer(small_config(seed=1), tmp_path / "c")
+    for _ in range(3):
+        sa, sb, sc = a._iteration(), b._iteration(), c._iteration()
+    assert sa == sb
+    for pa, pb in zip(a.model.parameters(), b.model.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=0)
+    assert any(not torch.equal(pa, pc) for pa, pc in zip(a.model.parameters(), c.model.parameters()))
+
+
+def test_task_aware_imitation_and_a2c_reach_the_belief(tmp_path):
+    # no regularizers: only A2C and L^IM can move the belief
+    tr = Trainer(small_config(**{"loss.reg_coef": 0.0, "loss.onpolicy_reg": "false"}), tmp_path)
+    before = params(tr.model, "belief")
+    tr._iteration()
+    assert changed(before, tr.model, "belief")
+    # L^IM alone (A2C detached from the belief is the task-agnostic wiring): still reaches it
+    tr2 = Trainer(small_config(**{"loss.reg_coef": 0.0, "loss.onpolicy_reg": "false", "loss.value_coef": 0.0}),
+                  tmp_path / "2")
+    tr2.model.actor.mean.weight.data.zero_()
+    before = params(tr2.model, "belief")
+    stats = tr2._iteration()
+    assert "imitation_loss" in stats and changed(before, tr2.model, "belief")
+
+
+def test_detached_belief_gets_no_imitation_gradient(tmp_path):
+    # task-agnostic with the L^AR coefficient at 0: nothing may reach the belief
+    cfg = small_config("task-agnostic", **{"loss.reg_coef": 0.0})
+    tr = Trainer(cfg, tmp_path)
+    before = params(tr.model, "belief")
+    disc_before = params(tr.model, "disc")
+    stats = tr._iteration()
+    assert "imitation_loss" not in stats
+    assert not changed(before, tr.model, "belief")
+    assert changed(disc_before, tr.model, "disc")  # D itself still learns
+    # with L^AR on, the belief learns from the forward prediction only
+    tr = Trainer(small_config("task-agnostic"), tmp_path / "b")
+    before = params(tr.model, "belief")
+    stats = tr._iteration()
+    assert changed(before, tr.model, "belief")
+    assert {k for k in stats if k.startswith("reg_")} == {"reg_agent_forward_1", "reg_expert_forward_1"}
+
+
+def test_offpolicy_regularizers_run_on_replay(tmp_path):
+    tr = Trainer(small_config(**{"rollout.replay_streams": 1}), tmp_path)
+    # two fake finished episodes in the replay
+    for T in (12, 20):
+        tr.replay.add(np.random.randn(T + 1, tr.obs_dim).astype(np.float32), np.random.randn(T, tr.act_dim).astype(np.float32))
+    stats = tr._iteration()
+    for term in ("forward", "inverse", "action"):
+        assert f"reg_replay_{term}_1" in stats and f"reg_replay_{term}_6" in stats
+    noreg = Trainer(small_config("bmil-noreg"), tmp_path / "n")
+    assert noreg.model.reg is None and not noreg.use_replay
+
+
+def test_nonfinite_stops_with_clear_message(tmp_path):
+    tr = Trainer(small_config(), tmp_path)
+    with torch.no_grad():
+        tr.model.critic[0].weight.fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="non-finite loss at update 0"):
+        tr._iteration()
+
+
+def test_steps_accounting(tmp_path):
+    from bmil.algos.config import agent_steps_for, paper_timesteps
+
+    cfg = make_config("bmil", TASK)
+    assert agent_steps_for(10_000_000, cfg) == 7_500_000
+    assert paper_timesteps(7_500_000, cfg) == 10_000_000
+    tr = Trainer(small_config(), tmp_path)
+    tr._iteration()
+    assert tr.agent_steps == 4 * 5
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "bmil.cli", *args]
+
+
+def test_kill_and_resume_subprocess(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "--task", TASK, "--timesteps", "3000", "--out", str(out), "--no-progress", "--eval-every", "0",
+            "--eval-episodes", "2", "--set", "run.checkpoint_minutes=0.002", "--set", "run.log_every=1",
+            "--set", "rollout.num_envs=4", "--set", "rollout.num_expert_streams=2", "--set", "rollout.num_demos=5"]
+    p = subprocess.Popen(_cli(*args), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    ckpt = out / "checkpoint.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None:
+        if ckpt.exists() and (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 30:
+            break
+        time.sleep(0.2)
+    assert p.poll() is None, p.stdout.read().decode()
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    saved = torch.load(ckpt, weights_only=False)
+    step_at_ckpt = saved["counters"]["agent_steps"]
+    assert 0 < step_at_ckpt < 3000
+    r = subprocess.run(_cli(*args, "--resume"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"resumed from {ckpt} at agent step {step_at_ckpt}" in r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["agent_steps"] == 3000 and summary["task"] == TASK
+    updates = [int(line.split(",")[0]) for line in (out / "metrics.csv").read_text().splitlines()[1:]]
+    assert updates == sorted(set(updates)) and updates[-1] == 150  # no duplicate or lost rows
+    ev = subprocess.run(_cli("eval", str(out), "--episodes", "2", "--json"), capture_output=True, text=True, check=True)
+    assert json.loads(ev.stdout)["episodes"] == 2
