@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/bmil train --algo bmil --task InvertedPendulum-P --seed 0 --timesteps 60000 --out runs/demo/bmil-InvertedPendulum-P --eval-episodes 10
+	$(BIN)/bmil train --algo bmil --task InvertedPendulum-P --seed 0 --timesteps 100000 --out runs/demo/bmil-InvertedPendulum-P --eval-episodes 10 --resume
 
 test: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q

@@ -59,6 +59,26 @@ def cmd_expert_eval(args) -> None:
               f"(committed table: {info.get('return_mean'):.1f})")
 
 
+def cmd_expert_table(args) -> None:
+    """The committed table of shipped experts (from their expert.json) against the paper's levels."""
+    from bmil.envs import TASKS
+    from bmil.experts.train import expert_dir
+    from bmil.utils.io import read_json
+
+    lines = ["| task | algo | train steps | return (20 episodes) | paper expert level | meets it | commit |",
+             "|---|---|---|---|---|---|---|"]
+    for name, spec in TASKS.items():
+        p = expert_dir(name) / "expert.json"
+        if not p.exists():
+            lines.append(f"| {name} | - | - | not trained yet | {spec.expert_target:.0f} | no | - |")
+            continue
+        e = read_json(p)
+        ok = "yes" if e["return_mean"] >= spec.expert_target else "no"
+        lines.append(f"| {name} | {e['algo']} | {e['train_steps']} | {e['return_mean']:.1f} +- {e['return_std']:.1f} "
+                     f"| {spec.expert_target:.0f} | {ok} | {str(e.get('commit', ''))[:10]} |")
+    print("\n".join(lines))
+
+
 def cmd_expert_ship(args) -> None:
     from bmil.experts.train import ship_expert
 
@@ -126,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=10_000)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_expert_eval)
+    s = exs.add_parser("table", help="Markdown table of the shipped experts (docs/experts.md)")
+    s.set_defaults(func=cmd_expert_table)
     s = exs.add_parser("ship", help="copy a finished run's best policy into the package assets")
     s.add_argument("task")
     s.add_argument("run", help="the run folder")
