@@ -35,6 +35,74 @@ def _agnostic(cfg):
     cfg.model.ks = [1]
 
 
+@preset("bmil-forward", "BMIL with the forward regularizer only (k={1,5})")
+def _fwd(cfg):
+    cfg.model.reg_terms = ["forward"]
+
+
+@preset("bmil-inverse", "BMIL with the inverse regularizer only (k={1,5})")
+def _inv(cfg):
+    cfg.model.reg_terms = ["inverse"]
+
+
+@preset("bmil-action", "BMIL with the action-sequence regularizer only (k={1,5})")
+def _act(cfg):
+    cfg.model.reg_terms = ["action"]
+
+
+@preset("bmil-k1", "BMIL with single-step predictions only (k={1})")
+def _k1(cfg):
+    cfg.model.ks = [1]
+
+
+@preset("bmil-k1-10", "BMIL with k={1,10}")
+def _k110(cfg):
+    cfg.model.ks = [1, 10]
+
+
+@preset("bmil-encoding", "BMIL predicting in the observation encoder's space, no gradient through the target")
+def _enc(cfg):
+    cfg.model.reg_space = "encoding"
+
+
+def _no_belief_sharing(cfg):
+    cfg.model.disc_reads_belief = False
+    cfg.model.reg_terms = []
+    cfg.rollout.replay_episodes = 0
+
+
+@preset("gail", "GAIL: feed-forward policy and discriminator on (o_t, a_t), no belief module")
+def _gail(cfg):
+    cfg.model.belief = False
+    cfg.model.policy_reads_belief = False
+    _no_belief_sharing(cfg)
+
+
+@preset("gail-stack", "GAIL on o_t concatenated with the 3 previous observations")
+def _gail_stack(cfg):
+    _gail(cfg)
+    cfg.model.obs_stack = 4
+
+
+@preset("gail-mdp", "GAIL on the full observation (the paper's sanity check); the task's view is dropped")
+def _gail_mdp(cfg):
+    from bmil.envs import parse_task
+
+    _gail(cfg)
+    cfg.task = parse_task(cfg.task)[0].name
+
+
+@preset("gail-rf", "GAIL-RF: recurrent (GRU) policy, feed-forward discriminator on (o_t, a_t)")
+def _gail_rf(cfg):
+    _no_belief_sharing(cfg)
+
+
+@preset("gail-rr", "GAIL-RR: recurrent policy and a recurrent discriminator with its own GRU, nothing shared")
+def _gail_rr(cfg):
+    _no_belief_sharing(cfg)
+    cfg.model.disc_recurrent = True
+
+
 def make_config(algo: str, task: str, seed: int = 0, **run) -> TrainConfig:
     if algo not in PRESETS:
         raise ValueError(f"unknown algorithm {algo!r}; known: {', '.join(PRESETS)}")

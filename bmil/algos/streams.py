@@ -93,6 +93,23 @@ class EpisodeStreams:
         self.cur, self.pos = list(state["cur"]), np.asarray(state["pos"]).copy()
 
 
+class ObsStack:
+    """o_t with the (size - 1) previous observations of each stream, zeros before the episode start."""
+
+    def __init__(self, num_streams: int, obs_dim: int, size: int):
+        self.size = size
+        self.past = np.zeros((num_streams, size - 1, obs_dim), np.float32)
+
+    def push(self, obs: np.ndarray, first: np.ndarray) -> np.ndarray:
+        self.past[first > 0.5] = 0.0
+        out = np.concatenate([obs[:, None], self.past], 1)
+        self.past = out[:, :-1].copy()
+        return out.reshape(len(obs), -1)
+
+    def window(self, obs: np.ndarray, first: np.ndarray) -> np.ndarray:
+        return np.stack([self.push(obs[t], first[t]) for t in range(len(obs))])
+
+
 def to_torch(batch: dict, device) -> dict:
     out = {}
     for k, v in batch.items():

@@ -34,7 +34,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 import bmil  # noqa: F401  (registers the tasks)
 from bmil.algos import losses as L
 from bmil.algos.config import TrainConfig, paper_timesteps
-from bmil.algos.streams import EpisodeReplay, EpisodeStreams, to_torch
+from bmil.algos.streams import EpisodeReplay, EpisodeStreams, ObsStack, to_torch
 from bmil.data import load_demos
 from bmil.envs import env_id, parse_task
 from bmil.nets.model import BMILModel
@@ -104,7 +104,10 @@ class Trainer:
         if self.demos[0][0].shape[1] != self.obs_dim:
             raise ValueError(f"demonstrations have observations of size {self.demos[0][0].shape[1]} "
                              f"but task {cfg.task} observes {self.obs_dim}")
-        self.model = BMILModel(m, self.obs_dim, self.act_dim).to(self.device)
+        self.stack = m.obs_stack
+        self.model = BMILModel(m, self.obs_dim, self.act_dim,
+                               stack_dim=self.obs_dim * self.stack if self.stack > 1 else None).to(self.device)
+        self.expert_obs_stack = ObsStack(r.num_expert_streams, self.obs_dim, self.stack) if self.stack > 1 else None
         self.model_params = self.model.model_parameters()
         self.model_opt = torch.optim.RMSprop(self.model_params, lr=cfg.optim.lr, alpha=cfg.optim.alpha,
                                              eps=cfg.optim.eps)
@@ -150,6 +153,7 @@ class Trainer:
         self.disc_carry.h = torch.zeros_like(self.disc_carry.h)
         self.disc_carry.hist.clear()
         self.h_live = torch.zeros_like(self.agent_carry.h)
+        self.agent_obs_stack = ObsStack(n, self.obs_dim, self.stack) if self.stack > 1 else None
 
     def norm(self, x: np.ndarray) -> np.ndarray:
         c = self.cfg.rollout.obs_clip
@@ -160,7 +164,7 @@ class Trainer:
     def _rollout(self) -> dict:
         r, model = self.cfg.rollout, self.model
         c, B = r.rollout_len, r.num_envs
-        keys = ("obs", "act", "prev_act", "first", "next_obs", "prev_obs", "true_rew", "nonterminal", "trunc_boot")
+        keys = ("obs", "obs_in", "act", "prev_act", "first", "next_obs", "prev_obs", "true_rew", "nonterminal", "trunc_boot")
         buf = {k: [] for k in keys}
         truncated_any = []
         h = self.h_live
@@ -170,7 +174,8 @@ class Trainer:
             first_t = torch.as_tensor(self.first)
             if model.belief is not None:
                 h = model.belief.step(on_t, torch.as_tensor(self.prev_act), h, first_t)
-            feats = model.features(h, on_t, False)
+            on_in = self.agent_obs_stack.push(on, self.first) if self.agent_obs_stack is not None else on
+            feats = model.features(h, torch.as_tensor(on_in), False)
             act = model.actor.sample(feats, generator=self.gen).numpy()
             nxt, rew, term, trunc, info = self.envs.step(np.clip(act, self.act_low, self.act_high))
             nxt = nxt.astype(np.float32)
@@ -180,6 +185,7 @@ class Trainer:
                 for i in np.flatnonzero(done):
                     real_next[i] = info["final_obs"][i]
             buf["obs"].append(on)
+            buf["obs_in"].append(on_in)
             buf["act"].append(act.astype(np.float32))
             buf["prev_act"].append(self.prev_act.copy())
             buf["first"].append(self.first.copy())
@@ -214,7 +220,11 @@ class Trainer:
         else:
             h_next = h
         self.h_live = h  # b_{c-1}: the next rollout starts by stepping from it
-        last_v = model.critic(model.features(h_next, on, False)).squeeze(-1)
+        on_in = on
+        if self.agent_obs_stack is not None:
+            past = self.agent_obs_stack.past * (1 - self.first)[:, None, None]
+            on_in = torch.as_tensor(np.concatenate([on.numpy()[:, None], past], 1).reshape(len(on), -1))
+        last_v = model.critic(model.features(h_next, on_in, False)).squeeze(-1)
         boot = np.zeros((c, B), np.float32)
         if self.cfg.loss.bootstrap_truncation:
             tr = np.asarray(truncated_any)
@@ -222,12 +232,16 @@ class Trainer:
                 # the belief after the final observation: one more step from b_t
                 for t, i in zip(*np.nonzero(tr)):
                     fo = torch.as_tensor(self.norm(buf["next_obs"][t][i][None]))
+                    fo_in = fo
+                    if self.stack > 1:  # the final observation on top of the stack that acted at t
+                        prev = buf["obs_in"][t][i][None, : (self.stack - 1) * self.obs_dim]
+                        fo_in = torch.cat([fo, torch.as_tensor(prev)], -1)
                     if model.belief is not None:
                         bt = self._belief_at(buf, t, i)
                         bf = model.belief.step(fo, torch.as_tensor(buf["act"][t][i][None]), bt, torch.zeros(1))
                     else:
                         bf = torch.zeros(1, 0)
-                    boot[t, i] = float(model.critic(model.features(bf, fo, False)).squeeze())
+                    boot[t, i] = float(model.critic(model.features(bf, fo_in, False)).squeeze())
         batch = {k: np.asarray(v, np.float32) for k, v in buf.items() if k not in ("trunc_boot",)}
         batch["trunc_boot"] = boot
         batch["last_v"] = last_v.numpy()
@@ -273,7 +287,12 @@ class Trainer:
         ag = to_torch(roll, self.device)
         ex_raw = self.expert_streams.next_batch(self.demos, c)
         self.obs_rms.update(ex_raw["obs"].reshape(-1, self.obs_dim))
-        ex = to_torch(self._normed(ex_raw), self.device)
+        ex_raw = self._normed(ex_raw)
+        if self.expert_obs_stack is not None:
+            ex_raw["obs_in"] = self.expert_obs_stack.window(ex_raw["obs"], ex_raw["first"])
+        else:
+            ex_raw["obs_in"] = ex_raw["obs"]
+        ex = to_torch(ex_raw, self.device)
         ex["prev_obs"] = ex["prev_obs"] * (1 - ex["first"][..., None])
 
         # beliefs with gradient over the window
@@ -290,8 +309,8 @@ class Trainer:
             db_ag = db_ex = None
 
         # ---- discriminator: reward before its update, then one update on detached beliefs
-        x_ag = model.disc_features(b_ag, db_ag, ag["obs"], detach_belief=True)
-        x_ex = model.disc_features(b_ex, db_ex, ex["obs"], detach_belief=True)
+        x_ag = model.disc_features(b_ag, db_ag, ag["obs_in"], detach_belief=True)
+        x_ex = model.disc_features(b_ex, db_ex, ex["obs_in"], detach_belief=True)
         logit_ag = model.disc(x_ag, ag["act"])
         logit_ex = model.disc(x_ex, ex["act"])
         with torch.no_grad():
@@ -305,7 +324,7 @@ class Trainer:
         self.disc_opt.step()
 
         # ---- A2C on the belief (task-aware: gradients reach the belief)
-        feats = model.features(b_ag, ag["obs"], detach_belief=agnostic)
+        feats = model.features(b_ag, ag["obs_in"], detach_belief=agnostic)
         values = model.critic(feats).squeeze(-1)
         logp = model.actor.log_prob(feats, ag["act"])
         rew = reward + lc.gamma * ag["trunc_boot"]
@@ -319,8 +338,8 @@ class Trainer:
         if model.belief is not None and not agnostic and model.cfg.disc_reads_belief and lc.imitation_coef:
             for p in model.disc_parameters():
                 p.requires_grad_(False)
-            la = model.disc(model.disc_features(b_ag, db_ag, ag["obs"], False), ag["act"], detach_action_encoding=True)
-            le = model.disc(model.disc_features(b_ex, db_ex, ex["obs"], False), ex["act"], detach_action_encoding=True)
+            la = model.disc(model.disc_features(b_ag, db_ag, ag["obs_in"], False), ag["act"], detach_action_encoding=True)
+            le = model.disc(model.disc_features(b_ex, db_ex, ex["obs_in"], False), ex["act"], detach_action_encoding=True)
             for p in model.disc_parameters():
                 p.requires_grad_(True)
             im = L.belief_imitation_loss(la, le, lab_ag, lab_ex)
@@ -400,6 +419,7 @@ class Trainer:
             "obs_rms": {"mean": self.obs_rms.mean, "var": self.obs_rms.var, "count": self.obs_rms.count},
             "replay": self.replay.state(), "replay_streams": self.replay_streams.state(),
             "expert_streams": self.expert_streams.state(),
+            "expert_obs_stack": None if self.expert_obs_stack is None else self.expert_obs_stack.past,
             "carry": {k: getattr(self, k).state() for k in ("expert_carry", "replay_carry", "disc_expert_carry")},
             "rng": {"numpy": self.rng.bit_generator.state, "torch_gen": self.gen.get_state(),
                     "torch": torch.get_rng_state(), "python": random.getstate(), "np_global": np.random.get_state()},
@@ -421,6 +441,8 @@ class Trainer:
         self.replay.load(s["replay"])
         self.replay_streams.load(s["replay_streams"])
         self.expert_streams.load(s["expert_streams"])
+        if self.expert_obs_stack is not None and s.get("expert_obs_stack") is not None:
+            self.expert_obs_stack.past = s["expert_obs_stack"]
         for k, v in s["carry"].items():
             getattr(self, k).load(v)
         self.rng.bit_generator.state = s["rng"]["numpy"]
@@ -559,6 +581,7 @@ class Trainer:
 def save_policy(path: Path, tr: Trainer) -> None:
     """The final weights and what evaluation needs (no optimizer, no replay)."""
     state = {"config": tr.cfg.to_dict(), "model": tr.model.state_dict(), "obs_dim": tr.obs_dim, "act_dim": tr.act_dim,
+             "stack": tr.stack,
              "obs_rms": {"mean": tr.obs_rms.mean, "var": tr.obs_rms.var, "count": tr.obs_rms.count}}
     atomic_write(path, lambda p: torch.save(state, p))
 
@@ -566,7 +589,8 @@ def save_policy(path: Path, tr: Trainer) -> None:
 def load_policy(path: str | Path):
     s = torch.load(path, map_location="cpu", weights_only=False)
     cfg = TrainConfig.from_dict(s["config"])
-    model = BMILModel(cfg.model, s["obs_dim"], s["act_dim"])
+    st = s.get("stack", 1)
+    model = BMILModel(cfg.model, s["obs_dim"], s["act_dim"], stack_dim=s["obs_dim"] * st if st > 1 else None)
     model.load_state_dict(s["model"])
     rms = RunningMeanStd(shape=(s["obs_dim"],))
     rms.mean, rms.var, rms.count = s["obs_rms"]["mean"], s["obs_rms"]["var"], s["obs_rms"]["count"]
@@ -586,11 +610,15 @@ def evaluate_model(model, env_name: str, obs_rms, obs_clip: float, episodes: int
     rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
     active = np.ones(episodes, bool)
     gen = torch.Generator().manual_seed(seed)
+    size = model.cfg.obs_stack
+    stack = ObsStack(episodes, obs.shape[1], size) if size > 1 else None
     while active.any():
-        on = torch.as_tensor(np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -obs_clip, obs_clip).astype(np.float32))
+        on_np = np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -obs_clip, obs_clip).astype(np.float32)
+        on = torch.as_tensor(on_np)
         if model.belief is not None:
             h = model.belief.step(on, prev, h, first)
-        a = model.actor.sample(model.features(h, on, False), deterministic=deterministic, generator=gen)
+        on_in = torch.as_tensor(stack.push(on_np, first.numpy())) if stack is not None else on
+        a = model.actor.sample(model.features(h, on_in, False), deterministic=deterministic, generator=gen)
         an = a.numpy()
         for i in np.flatnonzero(active):
             o, r, term, trunc, _ = envs[i].step(np.clip(an[i], low, high))

@@ -129,13 +129,15 @@ class BMILModel(nn.Module):
         ff_dim = stack_dim or obs_dim
         self.belief = Belief(obs_dim, act_dim, cfg.belief_dim, tuple(cfg.obs_encoder), cfg.act_encoder) if cfg.belief else None
         bdim = cfg.belief_dim if cfg.belief else 0
+        if not (cfg.policy_reads_belief and cfg.belief) and not cfg.policy_reads_obs:
+            raise ValueError("the policy reads nothing: enable model.policy_reads_obs or the belief")
         pol_in = (bdim if cfg.policy_reads_belief else 0) + (ff_dim if cfg.policy_reads_obs else 0)
         self.actor = Actor(pol_in, act_dim, tuple(cfg.hidden), cfg.log_std_init, cfg.mean_init_gain)
         self.critic = mlp(pol_in, tuple(cfg.hidden), 1)
         # the discriminator's own recurrent encoder (GAIL-RR), not shared with the policy
         self.disc_belief = (Belief(obs_dim, act_dim, cfg.belief_dim, tuple(cfg.obs_encoder), cfg.act_encoder)
                             if cfg.disc_recurrent else None)
-        disc_b = bdim if cfg.disc_reads_belief else (cfg.belief_dim if cfg.disc_recurrent else 0)
+        disc_b = (bdim if cfg.disc_reads_belief else 0) + (cfg.belief_dim if cfg.disc_recurrent else 0)
         d_in = disc_b + (ff_dim if cfg.disc_reads_obs else 0)
         self.disc = Discriminator(d_in, act_dim, tuple(cfg.hidden), cfg.act_encoder)
         self.reg = None
@@ -162,7 +164,7 @@ class BMILModel(nn.Module):
     def features(self, b, obs_in, detach_belief: bool):
         """Input of actor and critic: [b_t, o_t] by default."""
         parts = []
-        if self.cfg.policy_reads_belief:
+        if self.cfg.policy_reads_belief and self.belief is not None:
             parts.append(b.detach() if detach_belief else b)
         if self.cfg.policy_reads_obs:
             parts.append(obs_in)
@@ -170,7 +172,7 @@ class BMILModel(nn.Module):
 
     def disc_features(self, b, db, obs_in, detach_belief: bool):
         parts = []
-        if self.cfg.disc_reads_belief:
+        if self.cfg.disc_reads_belief and self.belief is not None:
             parts.append(b.detach() if detach_belief else b)
         if self.cfg.disc_recurrent:
             parts.append(db)
