@@ -136,3 +136,12 @@ def test_gail_mdp_uses_full_observation(tmp_path):
     assert cfg.task == "InvertedPendulum"
     tr = build("gail-mdp", tmp_path)
     assert tr.obs_dim == 4 and tr.model.actor.body[0].in_features == 4
+
+
+@pytest.mark.parametrize("algo", ["bc", "bc-rnn"])
+def test_bc(tmp_path, algo):
+    tr = build(algo, tmp_path)
+    assert tr.bc and (tr.model.belief is None) == (algo == "bc")
+    moved, stats = grads_after(tr)
+    assert moved["actor"] and not moved["disc"] and "bc_loss" in stats
+    assert tr.agent_steps == 0 and tr.bc_samples == 2 * 5  # expert transitions, no environment steps

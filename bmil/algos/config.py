@@ -64,6 +64,9 @@ class LossConfig:
     # "task_aware": belief trained by actor, critic and L^IM (BMIL); "agnostic": belief detached
     # from actor, critic and D and trained only by L^AR (the forward 1-step prediction).
     belief_training: str = "task_aware"
+    # "gail" (adversarial imitation, the paper) or "bc" (behavioural cloning on the expert streams:
+    # no environment steps but evaluation; run.timesteps then counts expert transitions used)
+    objective: str = "gail"
     onpolicy_reg: bool = True  # 1-step terms on the on-policy and expert streams
     bootstrap_truncation: bool = True  # bootstrap V at time-limit ends (the 2018 code treated them as terminal)
 

@@ -125,7 +125,11 @@ class Trainer:
         self.replay_streams = EpisodeStreams(r.replay_streams, self.rng)
         self.use_replay = self.model.reg is not None and r.replay_episodes > 0
         self.replay = EpisodeReplay(r.replay_episodes)
-        self.steps_per_update = r.num_envs * r.rollout_len
+        self.bc = cfg.loss.objective == "bc"
+        if cfg.loss.objective not in ("gail", "bc"):
+            raise ValueError(f"loss.objective must be 'gail' or 'bc', got {cfg.loss.objective!r}")
+        self.bc_samples = 0
+        self.steps_per_update = (r.num_expert_streams if self.bc else r.num_envs) * r.rollout_len
         self.total_updates = max(1, math.ceil(cfg.run.timesteps / self.steps_per_update))
         self.update = 0
         self.agent_steps = 0
@@ -275,16 +279,11 @@ class Trainer:
                 b[k] = self.norm(b[k])
         return b
 
-    def _iteration(self) -> dict:
-        cfg, model, lc = self.cfg, self.model, self.cfg.loss
-        r = cfg.rollout
-        c = r.rollout_len
-        agnostic = lc.belief_training == "agnostic"
-        roll = self._rollout()
-        # raw next/prev obs are normalized with the current statistics for the regularizers
-        roll["next_obs"] = self.norm(roll["next_obs"])
-        roll["prev_obs"] = self.norm(roll["prev_obs"]) * (1 - roll["first"][..., None])
-        ag = to_torch(roll, self.device)
+    def _progress(self) -> int:
+        return self.bc_samples if self.bc else self.agent_steps
+
+    def _expert_batch(self) -> dict:
+        c = self.cfg.rollout.rollout_len
         ex_raw = self.expert_streams.next_batch(self.demos, c)
         self.obs_rms.update(ex_raw["obs"].reshape(-1, self.obs_dim))
         ex_raw = self._normed(ex_raw)
@@ -294,6 +293,38 @@ class Trainer:
             ex_raw["obs_in"] = ex_raw["obs"]
         ex = to_torch(ex_raw, self.device)
         ex["prev_obs"] = ex["prev_obs"] * (1 - ex["first"][..., None])
+        return ex
+
+    def _bc_iteration(self) -> dict:
+        """Behavioural cloning: maximise log pi(a_E | b_E, o_E) on the expert streams."""
+        model = self.model
+        ex = self._expert_batch()
+        if model.belief is not None:
+            b = self.expert_carry.unroll(model.belief, ex["obs"], ex["prev_act"], ex["first"])
+        else:
+            b = torch.zeros(*ex["obs"].shape[:2], 0)
+        loss = -model.actor.log_prob(model.features(b, ex["obs_in"], False), ex["act"]).mean()
+        self._check_finite(loss, {"bc_loss": loss.item()})
+        self.model_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = float(torch.nn.utils.clip_grad_norm_(self.model_params, self.cfg.loss.max_grad_norm))
+        self.model_opt.step()
+        self.bc_samples += ex["obs"].shape[0] * ex["obs"].shape[1]
+        return {"bc_loss": loss.item(), "grad_norm": gn, "disc_acc_agent": float("nan"), "disc_acc_expert": float("nan")}
+
+    def _iteration(self) -> dict:
+        if self.bc:
+            return self._bc_iteration()
+        cfg, model, lc = self.cfg, self.model, self.cfg.loss
+        r = cfg.rollout
+        c = r.rollout_len
+        agnostic = lc.belief_training == "agnostic"
+        roll = self._rollout()
+        # raw next/prev obs are normalized with the current statistics for the regularizers
+        roll["next_obs"] = self.norm(roll["next_obs"])
+        roll["prev_obs"] = self.norm(roll["prev_obs"]) * (1 - roll["first"][..., None])
+        ag = to_torch(roll, self.device)
+        ex = self._expert_batch()
 
         # beliefs with gradient over the window
         if model.belief is not None:
@@ -424,7 +455,7 @@ class Trainer:
             "rng": {"numpy": self.rng.bit_generator.state, "torch_gen": self.gen.get_state(),
                     "torch": torch.get_rng_state(), "python": random.getstate(), "np_global": np.random.get_state()},
             "counters": {"update": self.update, "agent_steps": self.agent_steps, "episodes_done": self.episodes_done,
-                         "elapsed": self.elapsed},
+                         "elapsed": self.elapsed, "bc_samples": self.bc_samples},
             "episode_returns": list(self.episode_returns), "evals": self.evals, "commit": git_commit(),
         }
 
@@ -452,6 +483,7 @@ class Trainer:
         np.random.set_state(s["rng"]["np_global"])
         cnt = s["counters"]
         self.update, self.agent_steps, self.episodes_done, self.elapsed = (cnt[k] for k in ("update", "agent_steps", "episodes_done", "elapsed"))
+        self.bc_samples = cnt.get("bc_samples", 0)
         self.episode_returns = deque(s["episode_returns"], maxlen=100)
         self.evals = s["evals"]
         # Environments cannot be checkpointed mid-episode: they restart, seeded from the update count.
@@ -486,14 +518,14 @@ class Trainer:
                     w.writeheader()
                     w.writerows(kept)
         last_ckpt = time.time()
-        t_start, steps_start = time.time(), self.agent_steps
-        next_eval = (self.agent_steps // run.eval_every + 1) * run.eval_every if run.eval_every else None
-        bar = tqdm(total=run.timesteps, initial=self.agent_steps, unit="step", disable=not run.progress,
+        t_start, steps_start = time.time(), self._progress()
+        next_eval = (self._progress() // run.eval_every + 1) * run.eval_every if run.eval_every else None
+        bar = tqdm(total=run.timesteps, initial=self._progress(), unit="step", disable=not run.progress,
                    dynamic_ncols=True, smoothing=0.05)
         stop = {"now": False}
         old = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
         try:
-            while self.agent_steps < run.timesteps and not stop["now"]:
+            while self._progress() < run.timesteps and not stop["now"]:
                 lr = self._set_lr()
                 t0 = time.time()
                 stats = self._iteration()
@@ -501,9 +533,9 @@ class Trainer:
                 self.elapsed += time.time() - t0
                 bar.update(self.steps_per_update)
                 if self.update % run.log_every == 0:
-                    sps = (self.agent_steps - steps_start) / max(time.time() - t_start, 1e-9)
+                    sps = (self._progress() - steps_start) / max(time.time() - t_start, 1e-9)
                     ret = float(np.mean(list(self.episode_returns)[-10:])) if self.episode_returns else float("nan")
-                    row = {"update": self.update, "agent_steps": self.agent_steps,
+                    row = {"update": self.update, "agent_steps": self.agent_steps, "bc_samples": self.bc_samples,
                            "paper_timesteps": paper_timesteps(self.agent_steps, self.cfg), "lr": lr,
                            "train_return": ret, "episodes": self.episodes_done, "steps_per_s": sps,
                            "replay_episodes": len(self.replay), **stats}
@@ -513,7 +545,7 @@ class Trainer:
                             csv.DictWriter(f, fields).writeheader()
                     row.setdefault("eval_return_stochastic", "")
                     row.setdefault("eval_return_deterministic", "")
-                    if next_eval is not None and self.agent_steps >= next_eval:
+                    if next_eval is not None and self._progress() >= next_eval:
                         ev = self._eval_and_record()
                         row["eval_return_stochastic"] = ev["stochastic"]["return_mean"]
                         row["eval_return_deterministic"] = ev["deterministic"]["return_mean"]
@@ -561,6 +593,7 @@ class Trainer:
         recent = list(self.episode_returns)[-10:]
         summary = {
             "algo": self.cfg.algo, "task": self.cfg.task, "seed": self.cfg.seed, "agent_steps": self.agent_steps,
+            "bc_samples": self.bc_samples,
             "paper_timesteps": paper_timesteps(self.agent_steps, self.cfg),
             "final_return_mean": ev["stochastic"]["return_mean"], "final_return_std": ev["stochastic"]["return_std"],
             "final_return_deterministic_mean": ev["deterministic"]["return_mean"],
@@ -568,7 +601,7 @@ class Trainer:
             "eval_episodes": self.cfg.run.eval_episodes, "eval_seed": 10_000,
             "train_return_last10": float(np.mean(recent)) if recent else None,
             "expert_return": self.expert_return, "train_seconds": self.elapsed,
-            "agent_steps_per_s": self.agent_steps / max(self.elapsed, 1e-9),
+            "agent_steps_per_s": self.agent_steps / max(self.elapsed, 1e-9) if not self.bc else None,
             "commit": git_commit(), "config": self.cfg.to_dict(), "evals": self.evals,
         }
         write_json(self.out / "summary.json", summary)

@@ -31,6 +31,9 @@ def plot_run(run_dir: str | Path) -> Path:
     run_dir = Path(run_dir)
     c = _read(run_dir / "metrics.csv")
     x = np.asarray(c["agent_steps"])
+    xlabel = "agent steps"
+    if not np.nanmax(x, initial=0) and "bc_samples" in c:  # behavioural cloning takes no agent steps
+        x, xlabel = np.asarray(c["bc_samples"]), "expert transitions"
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     ax[0].plot(x, c["train_return"], label="training episodes (stochastic)", alpha=0.7)
     for key, lab in (("eval_return_stochastic", "eval, stochastic"), ("eval_return_deterministic", "eval, deterministic")):
@@ -38,18 +41,18 @@ def plot_run(run_dir: str | Path) -> Path:
         m = np.isfinite(y)
         if m.any():
             ax[0].plot(x[m], y[m], "o-", label=lab)
-    ax[0].set(title="true task return", xlabel="agent steps")
+    ax[0].set(title="true task return", xlabel=xlabel)
     ax[0].legend()
     ax[1].plot(x, c["disc_acc_agent"], label="D accuracy, agent")
     ax[1].plot(x, c["disc_acc_expert"], label="D accuracy, expert")
-    ax[1].set(title="discriminator", xlabel="agent steps", ylim=(0, 1.05))
+    ax[1].set(title="discriminator", xlabel=xlabel, ylim=(0, 1.05))
     ax[1].legend()
     for k in c:
         if k.startswith("reg_") or k in ("policy_loss", "value_loss", "disc_loss", "imitation_loss"):
             y = np.asarray(c[k])
             if np.isfinite(y).any():
                 ax[2].plot(x, np.abs(y), label=k, lw=0.8)
-    ax[2].set(title="loss terms (absolute value)", xlabel="agent steps", yscale="log")
+    ax[2].set(title="loss terms (absolute value)", xlabel=xlabel, yscale="log")
     ax[2].legend(fontsize=6, ncol=2)
     fig.tight_layout()
     out = run_dir / "training.png"
