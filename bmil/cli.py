@@ -35,7 +35,19 @@ def cmd_tasks(args) -> None:
 def cmd_expert_train(args) -> None:
     from bmil.experts.train import default_config, ship_expert, train_expert
 
-    cfg = default_config(args.task, algo=args.algo, timesteps=args.timesteps, seed=args.seed)
+    import dataclasses
+
+    from bmil.experts.train import ExpertConfig
+
+    kinds = {f.name: f.type for f in dataclasses.fields(ExpertConfig)}
+    extra = {}
+    for a in args.set:
+        k, _, v = a.partition("=")
+        if k not in kinds or k == "task":
+            raise ValueError(f"unknown expert config field {k!r}; known: {', '.join(n for n in kinds if n != 'task')}")
+        extra[k] = json.loads(v) if v[:1] in "[{" else (float(v) if "float" in str(kinds[k]) else
+                                                          int(v) if str(kinds[k]) == "int" else v)
+    cfg = default_config(args.task, algo=args.algo, timesteps=args.timesteps, seed=args.seed, **extra)
     out = args.out or f"runs/experts/{cfg.task}"
     result = train_expert(cfg, out, resume=args.resume)
     if args.ship:
@@ -138,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="run folder (default runs/experts/TASK)")
     s.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
     s.add_argument("--ship", action="store_true", help="copy the best policy into the package assets at the end")
+    s.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an ExpertConfig field, e.g. --set eval_episodes=20 --set stop_return=99999")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_expert_train)
     s = exs.add_parser("eval", help="evaluate the shipped expert on the true return")

@@ -137,3 +137,15 @@ def test_kill_and_resume_subprocess(tmp_path):
     assert updates == sorted(set(updates)) and updates[-1] == 150  # no duplicate or lost rows
     ev = subprocess.run(_cli("eval", str(out), "--episodes", "2", "--json"), capture_output=True, text=True, check=True)
     assert json.loads(ev.stdout)["episodes"] == 2
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    tr = Trainer(small_config(), tmp_path)
+    tr._iteration()
+    tr.save_checkpoint()
+    other = Trainer(small_config(**{"model.window": "paper"}), tmp_path)
+    with pytest.raises(ValueError, match=r"different configuration.*model.window: 'original' in the checkpoint, 'paper' now"):
+        other.load_checkpoint(tmp_path / "checkpoint.pt")
+    (tmp_path / "checkpoint.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="cannot read checkpoint"):
+        tr.load_checkpoint(tmp_path / "checkpoint.pt")

@@ -464,7 +464,16 @@ class Trainer:
         atomic_write(self.out / CKPT, lambda p: torch.save(state, p, pickle_protocol=pickle.HIGHEST_PROTOCOL))
 
     def load_checkpoint(self, path: Path) -> None:
-        s = torch.load(path, map_location=self.device, weights_only=False)
+        try:
+            s = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as e:  # a checkpoint is written atomically, so this is a foreign or damaged file
+            raise ValueError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from e
+        saved, now = s["config"], self.cfg.to_dict()
+        diff = [f"{sec}.{k}: {saved[sec][k]!r} in the checkpoint, {now[sec][k]!r} now"
+                for sec in ("model", "loss", "optim", "rollout") for k in now[sec] if saved[sec].get(k) != now[sec][k]]
+        diff += [f"{k}: {saved[k]!r} in the checkpoint, {now[k]!r} now" for k in ("algo", "task", "seed") if saved[k] != now[k]]
+        if diff:
+            raise ValueError(f"--resume with a different configuration than the run in {path.parent}: " + "; ".join(diff))
         self.model.load_state_dict(s["model"])
         self.model_opt.load_state_dict(s["model_opt"])
         self.disc_opt.load_state_dict(s["disc_opt"])
