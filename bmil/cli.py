@@ -193,8 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_demos_import)
 
     from bmil.algos.cli import add_commands
+    from bmil.experiments.cli import add_commands as add_experiment_commands
 
     add_commands(sub)
+    add_experiment_commands(sub)
     return p
 
 

@@ -639,38 +639,9 @@ def load_policy(path: str | Path):
     return cfg, model, rms
 
 
-@torch.no_grad()
 def evaluate_model(model, env_name: str, obs_rms, obs_clip: float, episodes: int, deterministic: bool,
                    seed: int = 10_000) -> dict:
-    envs = [gym.make(env_name) for _ in range(episodes)]
-    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
-    act_dim = envs[0].action_space.shape[0]
-    low, high = envs[0].action_space.low, envs[0].action_space.high
-    h = torch.zeros(episodes, model.cfg.belief_dim)
-    prev = torch.zeros(episodes, act_dim)
-    first = torch.ones(episodes)
-    rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
-    active = np.ones(episodes, bool)
-    gen = torch.Generator().manual_seed(seed)
-    size = model.cfg.obs_stack
-    stack = ObsStack(episodes, obs.shape[1], size) if size > 1 else None
-    while active.any():
-        on_np = np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -obs_clip, obs_clip).astype(np.float32)
-        on = torch.as_tensor(on_np)
-        if model.belief is not None:
-            h = model.belief.step(on, prev, h, first)
-        on_in = torch.as_tensor(stack.push(on_np, first.numpy())) if stack is not None else on
-        a = model.actor.sample(model.features(h, on_in, False), deterministic=deterministic, generator=gen)
-        an = a.numpy()
-        for i in np.flatnonzero(active):
-            o, r, term, trunc, _ = envs[i].step(np.clip(an[i], low, high))
-            obs[i] = o
-            rets[i] += r
-            lens[i] += 1
-            if term or trunc:
-                active[i] = False
-        prev, first = a, torch.zeros(episodes)
-    for e in envs:
-        e.close()
-    return {"return_mean": float(rets.mean()), "return_std": float(rets.std()), "episodes": episodes,
-            "length_mean": float(lens.mean()), "returns": rets.tolist()}
+    """True task return of `episodes` separate seeded episodes."""
+    from bmil.algos.agent import run_episodes
+
+    return run_episodes(model, env_name, obs_rms, obs_clip, episodes, deterministic, seed)

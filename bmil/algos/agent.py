@@ -1,0 +1,72 @@
+"""A trained agent acting in batches of environments: evaluation, probes and videos share it."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from bmil.algos.streams import ObsStack
+
+
+class PolicyRunner:
+    """Runs a BMILModel step by step over B parallel episodes (belief, stack and normalisation)."""
+
+    def __init__(self, model, obs_rms, obs_clip: float, num: int, act_dim: int, seed: int = 0):
+        self.model, self.rms, self.clip = model, obs_rms, obs_clip
+        self.num, self.act_dim = num, act_dim
+        self.gen = torch.Generator().manual_seed(seed)
+        self.h = torch.zeros(num, model.cfg.belief_dim)
+        self.prev = torch.zeros(num, act_dim)
+        self.first = torch.ones(num)
+        size = model.cfg.obs_stack
+        self.stack = ObsStack(num, model.obs_dim, size) if size > 1 else None
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip((obs - self.rms.mean) / np.sqrt(self.rms.var + 1e-8), -self.clip, self.clip).astype(np.float32)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Actions for a (num, obs_dim) batch, and the features the policy read (for probes)."""
+        on_np = self.normalize(obs)
+        on = torch.as_tensor(on_np)
+        m = self.model
+        if m.belief is not None:
+            self.h = m.belief.step(on, self.prev, self.h, self.first)
+        on_in = torch.as_tensor(self.stack.push(on_np, self.first.numpy())) if self.stack is not None else on
+        a = m.actor.sample(m.features(self.h, on_in, False), deterministic=deterministic, generator=self.gen)
+        self.prev, self.first = a, torch.zeros(self.num)
+        probe_in = self.h if m.belief is not None else on_in
+        return a.numpy(), probe_in.numpy().copy()
+
+
+def run_episodes(model, env_name: str, obs_rms, obs_clip: float, episodes: int, deterministic: bool,
+                 seed: int = 10_000, record=None, max_steps: int | None = None, make_kwargs: dict | None = None) -> dict:
+    """Run `episodes` seeded episodes side by side; ``record(i, features, info, env)`` sees every step."""
+    import gymnasium as gym
+
+    envs = [gym.make(env_name, **(make_kwargs or {})) for _ in range(episodes)]
+    obs, infos = [], []
+    for i, e in enumerate(envs):
+        o, inf = e.reset(seed=seed + i)
+        obs.append(o)
+        infos.append(inf)
+    obs = np.stack(obs).astype(np.float32)
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    runner = PolicyRunner(model, obs_rms, obs_clip, episodes, envs[0].action_space.shape[0], seed)
+    rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
+    active = np.ones(episodes, bool)
+    while active.any():
+        acts, feats = runner.act(obs, deterministic)
+        for i in np.flatnonzero(active):
+            if record is not None:
+                record(i, feats[i], infos[i], envs[i])
+            o, r, term, trunc, infos[i] = envs[i].step(np.clip(acts[i], low, high))
+            obs[i] = o
+            rets[i] += r
+            lens[i] += 1
+            if term or trunc or (max_steps is not None and lens[i] >= max_steps):
+                active[i] = False
+    for e in envs:
+        e.close()
+    return {"return_mean": float(rets.mean()), "return_std": float(rets.std()), "episodes": episodes,
+            "length_mean": float(lens.mean()), "returns": rets.tolist()}

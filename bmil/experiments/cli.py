@@ -1,0 +1,82 @@
+"""CLI commands of the experiments: sweep, report, probe, video."""
+
+from __future__ import annotations
+
+import json
+
+
+def cmd_sweep(args) -> None:
+    from bmil.experiments.sweep import parse_seeds, plan, sweep
+
+    specs = plan(args.algos.split(","), args.tasks.split(","), parse_seeds(args.seeds), args.timesteps, args.out,
+                 args.set, args.eval_episodes)
+    results = sweep(specs, args.out, backend=args.backend, workers=args.workers, address=args.address,
+                    cpus_per_run=args.cpus_per_run)
+    if any(r["status"] == "failed" for r in results):
+        raise SystemExit(1)
+
+
+def cmd_report(args) -> None:
+    from bmil.experiments.report import write_report
+
+    print(f"report: {write_report(args.runs, args.out)}")
+
+
+def cmd_probe(args) -> None:
+    from pathlib import Path
+
+    from bmil.experiments.probe import probe_run
+    from bmil.utils.io import write_json
+
+    res = probe_run(args.run, episodes=args.episodes, alpha=args.alpha, deterministic=args.deterministic)
+    if Path(args.run).is_dir():
+        write_json(Path(args.run) / "probe.json", res)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"{res['algo']} on {res['task']}: R^2 from the {res['source']} to {res['hidden_sensors']} hidden sensors: "
+              f"{res['r2_overall']}")
+
+
+def cmd_video(args) -> None:
+    from bmil.experiments.video import record_video
+
+    res = record_video(args.run, args.out, episodes=args.episodes, max_steps=args.max_steps, width=args.width,
+                       height=args.height, deterministic=args.deterministic)
+    print(f"wrote {res['out']}: {res['frames']} frames, returns {res['returns']}")
+
+
+def add_commands(sub) -> None:
+    s = sub.add_parser("sweep", help="run a grid of algorithms x tasks x seeds, locally or on Ray (resumable)")
+    s.add_argument("--algos", required=True, help="comma-separated presets, e.g. bmil,gail-rf")
+    s.add_argument("--tasks", required=True, help="comma-separated tasks, e.g. Hopper-P,Walker2d-P")
+    s.add_argument("--seeds", default="0", help="e.g. 0-4 or 0,2,3")
+    s.add_argument("--timesteps", type=int, required=True, help="agent steps per run")
+    s.add_argument("--out", required=True)
+    s.add_argument("--workers", type=int, default=2, help="runs at a time (local), or CPUs of a local Ray instance")
+    s.add_argument("--backend", choices=["local", "ray"], default="local")
+    s.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
+    s.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs each Ray task declares")
+    s.add_argument("--eval-episodes", type=int, default=None)
+    s.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    s.set_defaults(func=cmd_sweep)
+    s = sub.add_parser("report", help="Markdown report with tables, learning curves and aggregates")
+    s.add_argument("runs", nargs="+", help="run or sweep folders")
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_report)
+    s = sub.add_parser("probe", help="R^2 of the hidden state from the belief (or observation), held-out episodes")
+    s.add_argument("run")
+    s.add_argument("--episodes", type=int, default=20)
+    s.add_argument("--alpha", type=float, default=1.0)
+    s.add_argument("--deterministic", action="store_true")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_probe)
+    s = sub.add_parser("video", help="render a trained agent offscreen to an mp4")
+    s.add_argument("run")
+    s.add_argument("--episodes", type=int, default=1)
+    s.add_argument("--out", required=True)
+    s.add_argument("--max-steps", type=int, default=None)
+    s.add_argument("--width", type=int, default=480)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--deterministic", action="store_true")
+    s.set_defaults(func=cmd_video)

@@ -1,0 +1,186 @@
+"""`bmil report`: paper-style tables, learning curves and aggregate statistics from run folders."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from bmil.experiments.paper import paper_value
+from bmil.experiments.plots import _read
+from bmil.utils.io import git_commit, read_json
+
+
+def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
+    """All run folders under ``paths`` and the runs that sweep manifests expect but lack a summary."""
+    runs, seen, missing = [], set(), []
+    for root in map(Path, paths):
+        if not root.exists():
+            missing.append(f"{root} (no such folder)")
+            continue
+        for cfgp in sorted(root.rglob("config.json")):
+            d = cfgp.parent.resolve()
+            if d in seen:
+                continue
+            seen.add(d)
+            c = read_json(cfgp)["config"]
+            run = {"dir": d, "algo": c["algo"], "task": c["task"], "seed": c["seed"], "summary": None, "probe": None}
+            if (d / "summary.json").exists():
+                run["summary"] = read_json(d / "summary.json")
+            if (d / "probe.json").exists():
+                run["probe"] = read_json(d / "probe.json")
+            runs.append(run)
+        for man in sorted(root.rglob("sweep.json")):
+            for spec in read_json(man)["runs"]:
+                if not (Path(spec["out"]) / "summary.json").exists():
+                    missing.append(f"{spec['algo']} / {spec['task']} / seed {spec['seed']} ({spec['out']})")
+    missing = sorted(set(missing))
+    for r in runs:
+        if r["summary"] is None:
+            tag = f"{r['algo']} / {r['task']} / seed {r['seed']} ({r['dir']}): not finished"
+            if not any(str(r["dir"]) in m for m in missing):
+                missing.append(tag)
+    return runs, missing
+
+
+def _finals(runs):
+    by = defaultdict(list)
+    for r in runs:
+        if r["summary"] is not None:
+            by[(r["task"], r["algo"])].append(r["summary"])
+    return by
+
+
+def _curves(runs, tasks, algos, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for algo in algos:
+            series = []
+            for r in runs:
+                if r["task"] == task and r["algo"] == algo and (r["dir"] / "metrics.csv").exists():
+                    c = _read(r["dir"] / "metrics.csv")
+                    x, y = np.asarray(c["agent_steps"]), np.asarray(c["train_return"])
+                    m = np.isfinite(y)
+                    if m.sum() >= 2:
+                        series.append((x[m], y[m]))
+            if not series:
+                continue
+            hi = min(s[0][-1] for s in series)
+            grid = np.linspace(0, hi, 100)
+            ys = np.stack([np.interp(grid, x, y) for x, y in series])
+            mu, sd = ys.mean(0), ys.std(0)
+            ax.plot(grid, mu, label=f"{algo} ({len(series)} seeds)")
+            ax.fill_between(grid, mu - sd, mu + sd, alpha=0.2)
+        ax.set(title=task, xlabel="agent steps", ylabel="episode return (training, stochastic)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "learning_curves.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _aggregate(finals, tasks, algos, out: Path):
+    """rliable interval estimates of expert-normalized final scores across tasks."""
+    score = {}
+    for algo in algos:
+        cols = []
+        for task in tasks:
+            s = finals.get((task, algo), [])
+            cols.append([x["final_return_mean"] / x["expert_return"] for x in s])
+        n = min(len(c) for c in cols) if cols else 0
+        if n == 0:
+            continue
+        score[algo] = np.array([c[:n] for c in cols]).T  # (runs, tasks)
+    if not score:
+        return None, None
+    from rliable import library as rly
+    from rliable import metrics
+
+    funcs = {"IQM": metrics.aggregate_iqm, "Mean": metrics.aggregate_mean, "Median": metrics.aggregate_median}
+    agg = lambda x: np.array([f(x) for f in funcs.values()])
+    reps = 2000
+    points, cis = rly.get_interval_estimates(score, agg, reps=reps)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from rliable import plot_utils
+
+    fig, _ = plot_utils.plot_interval_estimates(points, cis, metric_names=list(funcs), algorithms=list(score),
+                                                xlabel="expert-normalized score")
+    path = out / "aggregate.png"
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    rows = {a: {m: (float(points[a][i]), float(cis[a][0][i]), float(cis[a][1][i])) for i, m in enumerate(funcs)}
+            for a in score}
+    return rows, path
+
+
+def write_report(paths: list[str | Path], out: str | Path) -> Path:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs, missing = collect(paths)
+    finals = _finals(runs)
+    tasks = sorted({r["task"] for r in runs})
+    algos = sorted({r["algo"] for r in runs}, key=lambda a: (a != "bmil", a))
+    lines = ["# bmil report", "", f"Made by `bmil report {' '.join(map(str, paths))} --out {out}` at commit {git_commit()}.",
+             "", f"{len(runs)} runs found, {sum(r['summary'] is not None for r in runs)} finished.", ""]
+    if missing:
+        lines += ["## Missing or unfinished runs", ""] + [f"- {m}" for m in missing] + [""]
+    lines += ["## Final returns", "",
+              "Mean +- std over seeds of each run's final evaluation (stochastic policy, true task return); "
+              "in brackets the paper's number (10M paper timesteps = 7.5M agent steps; 5 seeds). "
+              "Agent steps are each run's own budget.", ""]
+    lines += ["| task | " + " | ".join(algos) + " |", "|---|" + "---|" * len(algos)]
+    for task in tasks:
+        cells = []
+        for algo in algos:
+            s = finals.get((task, algo), [])
+            pv = paper_value(task, algo)
+            paper = f" ({pv})" if pv is not None else ""
+            if s:
+                v = np.array([x["final_return_mean"] for x in s])
+                steps = int(np.mean([x["agent_steps"] for x in s]))
+                cells.append(f"{v.mean():.1f} +- {v.std():.1f}{paper} [{len(s)} seeds, {steps} steps]")
+            else:
+                cells.append(f"-{paper}")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines += ["", "Normalized by the expert's return (the demonstrations' mean return):", "",
+              "| task | " + " | ".join(algos) + " |", "|---|" + "---|" * len(algos)]
+    for task in tasks:
+        cells = []
+        for algo in algos:
+            s = finals.get((task, algo), [])
+            cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.2f}" if s else "-")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    curves = _curves(runs, tasks, algos, out)
+    lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
+              "", f"![learning curves]({curves.name})", ""]
+    rows, agg = _aggregate(finals, tasks, algos, out)
+    if rows:
+        lines += ["## Aggregate over tasks", "",
+                  "Expert-normalized final scores, with 95% stratified-bootstrap confidence intervals (rliable).", "",
+                  "| algo | IQM | Mean | Median |", "|---|---|---|---|"]
+        for a, m in rows.items():
+            lines.append(f"| {a} | " + " | ".join(f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in m.values()) + " |")
+        lines += ["", f"![aggregate]({agg.name})", ""]
+    probes = [r for r in runs if r["probe"] is not None]
+    if probes:
+        lines += ["## Belief probes", "", "R^2 of a ridge regression from the policy's input (belief, or observation "
+                  "for feed-forward agents) to the hidden part of the state, on held-out episodes (`bmil probe`).", "",
+                  "| task | algo | seed | source | R^2 overall |", "|---|---|---|---|---|"]
+        for r in sorted(probes, key=lambda r: (r["task"], r["algo"], r["seed"])):
+            p = r["probe"]
+            lines.append(f"| {r['task']} | {r['algo']} | {r['seed']} | {p['source']} | {p['r2_overall']:.3f} |")
+        lines.append("")
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,167 @@
+"""Grids of runs (algorithms x tasks x seeds) on this machine or on a Ray cluster.
+
+Every run is a ``bmil train ... --resume`` subprocess writing into its own folder, so a
+sweep is resumable: finished runs (``summary.json``) are skipped, interrupted ones resume
+from their checkpoint, and a failed run is reported without stopping the others.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from bmil.algos.presets import PRESETS
+from bmil.envs import parse_task
+from bmil.utils.io import git_commit, read_json, write_json
+
+
+@dataclass
+class RunSpec:
+    algo: str
+    task: str
+    seed: int
+    timesteps: int
+    out: str
+    sets: list = field(default_factory=list)
+    eval_episodes: int | None = None
+
+    def command(self) -> list[str]:
+        cmd = [sys.executable, "-m", "bmil.cli", "train", "--algo", self.algo, "--task", self.task, "--seed",
+               str(self.seed), "--timesteps", str(self.timesteps), "--out", self.out, "--resume", "--no-progress"]
+        if self.eval_episodes is not None:
+            cmd += ["--eval-episodes", str(self.eval_episodes)]
+        for s in self.sets:
+            cmd += ["--set", s]
+        return cmd
+
+    def status(self) -> str:
+        d = Path(self.out)
+        if (d / "summary.json").exists():
+            return "done"
+        return "partial" if (d / "checkpoint.pt").exists() else "new"
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,3,7' -> [0, 3, 7]."""
+    seeds = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            seeds += list(range(int(a), int(b) + 1))
+        elif part:
+            seeds.append(int(part))
+    if not seeds:
+        raise ValueError(f"no seeds in {text!r}")
+    return seeds
+
+
+def plan(algos: list[str], tasks: list[str], seeds: list[int], timesteps: int, out: str | Path,
+         sets: list[str] | None = None, eval_episodes: int | None = None) -> list[RunSpec]:
+    for a in algos:
+        if a not in PRESETS:
+            raise ValueError(f"unknown algorithm {a!r}; known: {', '.join(PRESETS)}")
+    for t in tasks:
+        parse_task(t)
+    out = Path(out)
+    return [RunSpec(a, t, s, timesteps, str(out / a / t / f"seed{s}"), list(sets or []), eval_episodes)
+            for t in tasks for a in algos for s in seeds]
+
+
+def run_one(spec_dict: dict) -> dict:
+    """Run (or resume) one training run in a subprocess; never raises."""
+    spec = RunSpec(**spec_dict)
+    before = spec.status()
+    if before == "done":
+        return {"out": spec.out, "status": "skipped (done)", "returncode": 0, "seconds": 0.0}
+    Path(spec.out).mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with open(Path(spec.out) / "train.log", "a") as log:
+        log.write(f"\n# {' '.join(spec.command())}\n")
+        log.flush()
+        rc = subprocess.run(spec.command(), stdout=log, stderr=subprocess.STDOUT).returncode
+    res = {"out": spec.out, "status": "done" if rc == 0 and spec.status() == "done" else "failed",
+           "resumed": before == "partial", "returncode": rc, "seconds": time.time() - t0}
+    if res["status"] == "failed":
+        lines = (Path(spec.out) / "train.log").read_text().splitlines()
+        res["log_tail"] = "\n".join(lines[-15:])
+    else:
+        s = read_json(Path(spec.out) / "summary.json")
+        res["final_return_mean"] = s["final_return_mean"]
+    return res
+
+
+def run_local(specs: list[RunSpec], workers: int, report=print) -> list[dict]:
+    results = []
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        futures = {pool.submit(run_one, asdict(s)): s for s in specs}
+        for i, fut in enumerate(futures):
+            r = fut.result()
+            results.append(r)
+            report(_line(i + 1, len(specs), r))
+    return results
+
+
+def run_ray(specs: list[RunSpec], address: str | None, cpus_per_run: float = 1.0, num_cpus: int | None = None,
+            report=print) -> list[dict]:
+    """Each run is a Ray task declaring ``cpus_per_run`` CPUs. Without an address a local
+    Ray instance is started; run folders must be on storage every node sees."""
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        else:
+            # Ray runs its workers at nice 15 by default: next to any other busy process on this
+            # machine the runs would starve, so a local instance keeps them at normal priority.
+            os.environ.setdefault("RAY_worker_niceness", "0")
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=cpus_per_run)(run_one)
+        refs = [task.remote(asdict(s)) for s in specs]
+        results, pending = [], list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            r = ray.get(done[0])
+            results.append(r)
+            report(_line(len(results), len(specs), r))
+        return results
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _line(i: int, n: int, r: dict) -> str:
+    ret = f", final return {r['final_return_mean']:.1f}" if "final_return_mean" in r else ""
+    return f"[{i}/{n}] {r['status']}{' (resumed)' if r.get('resumed') else ''}: {r['out']} ({r['seconds']:.0f} s{ret})"
+
+
+def sweep(specs: list[RunSpec], out: str | Path, backend: str = "local", workers: int = 2, address: str | None = None,
+          cpus_per_run: float = 1.0) -> list[dict]:
+    out = Path(out)
+    manifest = {"runs": [asdict(s) for s in specs], "backend": backend, "commit": git_commit()}
+    write_json(out / "sweep.json", manifest)
+    todo = [s for s in specs if s.status() != "done"]
+    print(f"sweep: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run ({backend})")
+    skipped = [{"out": s.out, "status": "skipped (done)", "returncode": 0, "seconds": 0.0} for s in specs if s.status() == "done"]
+    if backend == "local":
+        results = run_local(todo, workers)
+    elif backend == "ray":
+        results = run_ray(todo, address, cpus_per_run, num_cpus=workers if not address else None)
+    else:
+        raise ValueError(f"unknown backend {backend!r}; known: local, ray")
+    results = skipped + results
+    manifest["results"] = results
+    write_json(out / "sweep.json", manifest)
+    failed = [r for r in results if r["status"] == "failed"]
+    print(f"sweep finished: {sum(r['status'] == 'done' for r in results)} ran, {len(skipped)} skipped, {len(failed)} failed")
+    for r in failed:
+        print(f"FAILED {r['out']} (exit {r['returncode']}):\n{r.get('log_tail', '')}")
+    return results

@@ -1,0 +1,113 @@
+"""Sweeps (local and Ray), reports, probes and videos on small real runs."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from bmil.experiments.probe import hidden_sensors, probe_run, ridge_r2
+from bmil.experiments.report import write_report
+from bmil.experiments.sweep import parse_seeds, plan, sweep
+
+TASK = "InvertedPendulum-P"
+SMALL = ["rollout.num_envs=4", "rollout.num_expert_streams=2", "rollout.num_demos=5", "run.log_every=2"]
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    specs = plan(["bmil", "gail"], [TASK], [0, 1], 400, out, SMALL, eval_episodes=2)
+    results = sweep(specs, out, backend="local", workers=2)
+    return out, specs, results
+
+
+def test_parse_seeds():
+    assert parse_seeds("0-4") == [0, 1, 2, 3, 4] and parse_seeds("1,3") == [1, 3]
+    with pytest.raises(ValueError, match="unknown algorithm 'bmill'"):
+        plan(["bmill"], [TASK], [0], 100, "x")
+
+
+def test_local_sweep_runs_every_run(swept):
+    out, specs, results = swept
+    assert sorted(r["status"] for r in results) == ["done"] * 4
+    for s in specs:
+        summary = json.loads((out / s.algo / TASK / f"seed{s.seed}" / "summary.json").read_text())
+        assert summary["agent_steps"] == 400 and summary["seed"] == s.seed and summary["algo"] == s.algo
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert len(manifest["runs"]) == 4 and len(manifest["results"]) == 4
+
+
+def test_resumed_sweep_skips_finished_and_reports_failures(swept, tmp_path):
+    out, specs, _ = swept
+    # one finished run is skipped, a broken one fails without stopping a new one
+    broken = plan(["bmil"], [TASK], [5], 400, out, SMALL + ["model.window=diagonal"], eval_episodes=2)
+    fresh = plan(["gail"], [TASK], [7], 400, out, SMALL, eval_episodes=2)
+    results = sweep(specs[:1] + broken + fresh, out, backend="local", workers=2)
+    by = {r["out"]: r for r in results}
+    assert by[specs[0].out]["status"] == "skipped (done)"
+    assert by[broken[0].out]["status"] == "failed" and "window must be 'original' or 'paper'" in by[broken[0].out]["log_tail"]
+    assert by[fresh[0].out]["status"] == "done"
+
+
+def test_ray_sweep(tmp_path):
+    pytest.importorskip("ray")
+    specs = plan(["gail"], [TASK], [0, 1], 400, tmp_path, SMALL, eval_episodes=2)
+    results = sweep(specs, tmp_path, backend="ray", workers=2)
+    assert sorted(r["status"] for r in results) == ["done", "done"]
+    assert all((tmp_path / "gail" / TASK / f"seed{s}" / "model.pt").exists() for s in (0, 1))
+
+
+def test_report_from_small_runs(swept, tmp_path):
+    out, specs, _ = swept
+    # a manifest that expects a run nobody made: the report lists it instead of failing
+    extra = tmp_path / "expected"
+    extra.mkdir()
+    (extra / "sweep.json").write_text(json.dumps({"runs": [
+        {"algo": "gail-rf", "task": TASK, "seed": 3, "timesteps": 1, "out": str(tmp_path / "never"), "sets": []}]}))
+    probe = probe_run(out / "bmil" / TASK / "seed0", episodes=4)
+    (out / "bmil" / TASK / "seed0" / "probe.json").write_text(json.dumps(probe))
+    rep = write_report([out, extra], tmp_path / "report")
+    text = rep.read_text()
+    assert "| InvertedPendulum-P | " in text and "[2 seeds, 400 steps]" in text
+    assert "gail-rf / InvertedPendulum-P / seed 3" in text
+    assert "IQM" in text and "Belief probes" in text
+    for png in ("learning_curves.png", "aggregate.png"):
+        assert (tmp_path / "report" / png).stat().st_size > 5000
+
+
+def test_ridge_probe_on_synthetic_data():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2000, 20))
+    w = rng.normal(size=(20, 3))
+    y = x @ w + 0.01 * rng.normal(size=(2000, 3))
+    r2 = ridge_r2(x[:1000], y[:1000], x[1000:], y[1000:])
+    assert (r2 > 0.99).all()
+    noise = rng.normal(size=(2000, 3))
+    r2n = ridge_r2(x[:1000], noise[:1000], x[1000:], noise[1000:])
+    assert (np.abs(r2n) < 0.05).all()
+
+
+def test_hidden_sensors_are_the_removed_ones():
+    idx, names = hidden_sensors("Hopper-P")
+    assert idx.tolist() == list(range(5, 11)) and names[0] == "qvel[0]"
+    assert hidden_sensors("Hopper")[0].size == 0
+
+
+def test_probe_real_run(swept):
+    out, _, _ = swept
+    p = probe_run(out / "gail" / TASK / "seed0", episodes=4)
+    assert p["source"] == "observation" and set(p["r2_per_sensor"]) == {"qvel[0]", "qvel[1]"}
+    assert np.isfinite(p["r2_overall"])
+
+
+def test_video_decodes(swept, tmp_path):
+    import imageio.v3 as iio
+
+    from bmil.experiments.video import record_video
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    res = record_video(swept[0] / "bmil" / TASK / "seed0", tmp_path / "v.mp4", max_steps=12, width=96, height=96)
+    frames = iio.imread(tmp_path / "v.mp4")
+    assert frames.shape[0] == res["frames"] > 0 and frames.shape[1:3] == (96, 96)
+    assert frames.std() > 0  # not a blank render
