@@ -193,3 +193,18 @@ def test_streams_flag_episode_starts():
     assert b1["win6"]["fwd_mask"].sum() == 0  # a 6-step window never fits in 3 steps
     b2 = s.next_batch([(obs, act)], 2)
     np.testing.assert_array_equal(b2["obs"][:, 0, 0], [2, 0])
+
+
+def test_unroll_equals_stepping():
+    m = make_model()
+    T, B = 6, 3
+    obs, act = torch.randn(T, B, OBS), torch.randn(T, B, ACT)
+    first = torch.zeros(T, B)
+    first[0], first[3, 1] = 1, 1
+    h0 = torch.randn(B, 256)
+    seq = m.belief.unroll(obs, act, h0, first)
+    h, steps = h0, []
+    for t in range(T):
+        h = m.belief.step(obs[t], act[t], h, first[t])
+        steps.append(h)
+    torch.testing.assert_close(seq, torch.stack(steps), rtol=1e-5, atol=1e-6)

@@ -47,44 +47,40 @@ class EpisodeStreams:
 
     def next_batch(self, source, c: int, horizons: list[int] = ()) -> dict:
         """The next c steps of every stream as (c, B, ...) arrays, with regularizer windows."""
-        keys = ("obs", "act", "prev_act", "next_obs", "prev_obs", "first")
-        out = {k: [[None] * self.B for _ in range(c)] for k in keys}
-        win = {n: [] for n in horizons}
+        segs = []  # (window offset t, stream i, obs, act, steps)
         for i in range(self.B):
             t = 0
             while t < c:
                 if self.cur[i] is None or self.pos[i] >= len(self.cur[i][1]):
                     self.cur[i], self.pos[i] = self._draw(source), 0
                 obs, act = self.cur[i]
-                T = len(act)
                 s0 = int(self.pos[i])
-                m = min(c - t, T - s0)
-                steps = np.arange(s0, s0 + m)
-                seg = {
-                    "obs": obs[steps], "act": act[steps], "next_obs": obs[steps + 1],
-                    "prev_act": np.where((steps > 0)[:, None], act[np.maximum(steps - 1, 0)], 0.0),
-                    "prev_obs": np.where((steps > 0)[:, None], obs[np.maximum(steps - 1, 0)], 0.0),
-                    "first": (steps == 0).astype(np.float32),
-                }
-                for j in range(m):
-                    for k in keys:
-                        out[k][t + j][i] = seg[k][j]
-                for n in horizons:
-                    win[n].append(((t, i), window_targets(obs, act, steps, n)))
+                m = min(c - t, len(act) - s0)
+                segs.append((t, i, obs, act, np.arange(s0, s0 + m)))
                 self.pos[i] += m
                 t += m
-        batch = {k: np.asarray(v, np.float32) for k, v in out.items()}
-        for n in horizons:
-            # reassemble (c, B) ordered windows
-            full = None
-            for (t, i), w in win[n]:
-                if full is None:
-                    full = {k: np.zeros((c, self.B) + v.shape[1:], np.float32) for k, v in w.items()}
-                m = len(w["fwd_mask"])
+        od, ad = segs[0][2].shape[1], segs[0][3].shape[1]
+        z = lambda *d: np.zeros((c, self.B) + d, np.float32)
+        out = {"obs": z(od), "act": z(ad), "prev_act": z(ad), "next_obs": z(od), "prev_obs": z(od), "first": z()}
+        wins = {n: None for n in horizons}
+        for t, i, obs, act, steps in segs:
+            sl = slice(t, t + len(steps))
+            out["obs"][sl, i] = obs[steps]
+            out["act"][sl, i] = act[steps]
+            out["next_obs"][sl, i] = obs[steps + 1]
+            later = steps > 0
+            out["prev_act"][sl, i][later] = act[steps[later] - 1]
+            out["prev_obs"][sl, i][later] = obs[steps[later] - 1]
+            out["first"][sl, i] = ~later
+            for n in horizons:
+                w = window_targets(obs, act, steps, n)
+                if wins[n] is None:
+                    wins[n] = {k: np.zeros((c, self.B) + v.shape[1:], np.float32) for k, v in w.items()}
                 for k, v in w.items():
-                    full[k][t:t + m, i] = v
-            batch[f"win{n}"] = full
-        return batch
+                    wins[n][k][sl, i] = v
+        for n in horizons:
+            out[f"win{n}"] = wins[n]
+        return out
 
     def state(self):
         return {"cur": self.cur, "pos": self.pos.copy()}

@@ -113,7 +113,8 @@ def _aggregate(finals, tasks, algos, out: Path):
     from rliable import plot_utils
 
     fig, _ = plot_utils.plot_interval_estimates(points, cis, metric_names=list(funcs), algorithms=list(score),
-                                                xlabel="expert-normalized score")
+                                                xlabel="expert-normalized score", max_ticks=3, subfigure_width=4.0,
+                                                row_height=0.6, xlabel_y_coordinate=-0.5)
     path = out / "aggregate.png"
     fig.savefig(path, dpi=90, bbox_inches="tight")
     import matplotlib.pyplot as plt

@@ -30,10 +30,14 @@ class Belief(nn.Module):
         return self.cell(x, h * keep)
 
     def unroll(self, obs, prev_act, h0, first):
-        """Run over (T, B, ...) inputs from the start state h0; returns beliefs (T, B, H)."""
+        """Run over (T, B, ...) inputs from the start state h0; returns beliefs (T, B, H).
+
+        The same function as T calls of ``step``; the encoders run once over the whole window."""
+        keep = (1.0 - first).unsqueeze(-1)
+        x = torch.cat([self.obs_enc(obs), self.act_enc(prev_act.detach() * keep)], -1)
         out, h = [], h0
         for t in range(obs.shape[0]):
-            h = self.step(obs[t], prev_act[t], h, first[t])
+            h = self.cell(x[t], h * keep[t])
             out.append(h)
         return torch.stack(out)
 
