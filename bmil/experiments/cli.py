@@ -46,7 +46,28 @@ def cmd_video(args) -> None:
     print(f"wrote {res['out']}: {res['frames']} frames, returns {res['returns']}")
 
 
+def cmd_publish(args) -> None:
+    """Copy what a finished run's results need (no checkpoint, no TensorBoard logs) to results/."""
+    import shutil
+    from pathlib import Path
+
+    from bmil.utils.io import read_json
+
+    run = Path(args.run)
+    s = read_json(run / "summary.json")
+    dest = Path(args.results) / s["algo"] / s["task"] / f"seed{s['seed']}"
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ("summary.json", "config.json", "metrics.csv", "model.pt", "training.png", "probe.json"):
+        if (run / name).exists():
+            shutil.copyfile(run / name, dest / name)
+    print(f"published {run} -> {dest}")
+
+
 def add_commands(sub) -> None:
+    s = sub.add_parser("publish", help="copy a finished run's summary, metrics, plot and final weights to results/")
+    s.add_argument("run")
+    s.add_argument("--results", default="results")
+    s.set_defaults(func=cmd_publish)
     s = sub.add_parser("sweep", help="run a grid of algorithms x tasks x seeds, locally or on Ray (resumable)")
     s.add_argument("--algos", required=True, help="comma-separated presets, e.g. bmil,gail-rf")
     s.add_argument("--tasks", required=True, help="comma-separated tasks, e.g. Hopper-P,Walker2d-P")
