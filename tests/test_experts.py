@@ -1,0 +1,37 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from bmil.experts.train import _Checkpointer, default_config, train_expert
+from bmil.utils.io import read_json
+
+
+def test_expert_train_checkpoints_and_resumes(tmp_path):
+    cfg = default_config("InvertedPendulum", timesteps=300, learning_starts=100, eval_every=100, eval_episodes=1,
+                         checkpoint_minutes=0.0, buffer_size=5000)
+    train_expert(cfg, tmp_path, progress=False)
+    ck = _Checkpointer(tmp_path).latest()
+    assert ck is not None and (ck / "replay_buffer.pkl").exists() and (ck / "model.zip").exists()
+    assert read_json(ck / "state.json")["evals"][-1]["steps"] == 300
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_expert(cfg, tmp_path, progress=False)
+    cfg.timesteps = 500
+    res = train_expert(cfg, tmp_path, resume=True, progress=False)
+    assert res["train_steps"] == 500
+    latest = _Checkpointer(tmp_path).latest()
+    assert latest.name == "ckpt-000000500" and not (tmp_path / "ckpt-000000300").exists()
+    assert [e["steps"] for e in read_json(latest / "state.json")["evals"]] == [100, 200, 300, 400, 500]
+
+
+def test_experts_train_on_the_full_observation():
+    with pytest.raises(ValueError, match="full observation"):
+        default_config("Hopper-P")
+
+
+def test_shipped_expert_eval_matches_table():
+    out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "eval", "InvertedPendulum", "--episodes", "3",
+                          "--json"], capture_output=True, text=True, check=True).stdout
+    res = json.loads(out[out.index("{"):])
+    assert res["return_mean"] >= 950 and abs(res["return_mean"] - res["committed_return_mean"]) < 50
