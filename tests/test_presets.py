@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -145,3 +146,18 @@ def test_bc(tmp_path, algo):
     moved, stats = grads_after(tr)
     assert moved["actor"] and not moved["disc"] and "bc_loss" in stats
     assert tr.agent_steps == 0 and tr.bc_samples == 2 * 5  # expert transitions, no environment steps
+
+
+def test_ant_log_std_init_and_entropy_bonus(tmp_path):
+    assert make_config("bmil", "Ant-P").model.log_std_init == -1.0
+    assert make_config("bmil", "Hopper-P").model.log_std_init == 0.0
+    from bmil.algos.config import ModelConfig
+    from bmil.nets.model import BMILModel
+
+    m = BMILModel(ModelConfig(log_std_init=-1.0), 3, 2)
+    ent = m.actor.entropy(torch.zeros(4, 256 + 3))
+    assert ent.shape == (4,) and torch.allclose(ent, torch.full((4,), 2 * (-1.0 + 0.5 * np.log(2 * np.pi * np.e))))
+    cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
+    override(cfg, ["rollout.num_envs=3", "rollout.num_expert_streams=2", "rollout.num_demos=3", "loss.entropy_coef=0.01"])
+    stats = Trainer(cfg, tmp_path)._iteration()
+    assert stats["entropy"] == pytest.approx(1 * (0.0 + 0.5 * np.log(2 * np.pi * np.e)), rel=1e-3)

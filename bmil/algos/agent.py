@@ -15,9 +15,10 @@ class PolicyRunner:
         self.model, self.rms, self.clip = model, obs_rms, obs_clip
         self.num, self.act_dim = num, act_dim
         self.gen = torch.Generator().manual_seed(seed)
-        self.h = torch.zeros(num, model.cfg.belief_dim)
-        self.prev = torch.zeros(num, act_dim)
-        self.first = torch.ones(num)
+        self.dev = next(model.parameters()).device
+        self.h = torch.zeros(num, model.cfg.belief_dim, device=self.dev)
+        self.prev = torch.zeros(num, act_dim, device=self.dev)
+        self.first = torch.ones(num, device=self.dev)
         size = model.cfg.obs_stack
         self.stack = ObsStack(num, model.obs_dim, size) if size > 1 else None
 
@@ -28,15 +29,16 @@ class PolicyRunner:
     def act(self, obs: np.ndarray, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
         """Actions for a (num, obs_dim) batch, and the features the policy read (for probes)."""
         on_np = self.normalize(obs)
-        on = torch.as_tensor(on_np)
+        on = torch.as_tensor(on_np, device=self.dev)
         m = self.model
         if m.belief is not None:
             self.h = m.belief.step(on, self.prev, self.h, self.first)
-        on_in = torch.as_tensor(self.stack.push(on_np, self.first.numpy())) if self.stack is not None else on
+        on_in = (torch.as_tensor(self.stack.push(on_np, self.first.cpu().numpy()), device=self.dev)
+                 if self.stack is not None else on)
         a = m.actor.sample(m.features(self.h, on_in, False), deterministic=deterministic, generator=self.gen)
-        self.prev, self.first = a, torch.zeros(self.num)
+        self.prev, self.first = a, torch.zeros(self.num, device=self.dev)
         probe_in = self.h if m.belief is not None else on_in
-        return a.numpy(), probe_in.numpy().copy()
+        return a.cpu().numpy(), probe_in.cpu().numpy().copy()
 
 
 def run_episodes(model, env_name: str, obs_rms, obs_clip: float, episodes: int, deterministic: bool,

@@ -56,9 +56,9 @@ def disc_accuracy(logits_agent, logits_expert):
 
 
 def belief_imitation_loss(logits_agent, logits_expert, labels_agent, labels_expert):
-    """L^IM as a loss for the belief (Eq. 8): the belief *maximises* D's classification loss,
+    """L^IM as a loss for the belief (Eq. 6): the belief *maximises* D's classification loss,
     i.e. minimises the Jensen-Shannon estimate. Evaluate the logits with the belief attached and
-    D's action encoding detached; its gradient holds Eq. 9's expert term (expert streams) and
+    D's action encoding detached; its gradient holds Eq. 7's expert term (expert streams) and
     pathwise term (agent streams); the policy-gradient term comes through the A2C loss."""
     return -disc_bce(logits_agent, logits_expert, labels_agent, labels_expert)
 

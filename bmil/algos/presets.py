@@ -123,6 +123,10 @@ def make_config(algo: str, task: str, seed: int = 0, **run) -> TrainConfig:
     if algo not in PRESETS:
         raise ValueError(f"unknown algorithm {algo!r}; known: {', '.join(PRESETS)}")
     cfg = TrainConfig(algo=algo, task=task, seed=seed)
+    from bmil.envs import parse_task
+
+    if parse_task(task)[0].name == "Ant":
+        cfg.model.log_std_init = -1.0  # as the original implementation did for Ant
     PRESETS[algo][1](cfg)
     for k, v in run.items():
         if v is not None:

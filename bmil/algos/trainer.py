@@ -50,8 +50,8 @@ class NonFiniteError(RuntimeError):
 class BeliefCarry:
     """The belief state of B streams, with the stored inputs of the last K windows (TBPTT)."""
 
-    def __init__(self, B: int, H: int, K: int):
-        self.h = torch.zeros(B, H)
+    def __init__(self, B: int, H: int, K: int, device=None):
+        self.h = torch.zeros(B, H, device=device)
         self.hist: deque = deque(maxlen=K)
 
     def unroll(self, belief, obs, prev_act, first):
@@ -116,11 +116,11 @@ class Trainer:
         self.obs_rms = RunningMeanStd(shape=(self.obs_dim,))
         self.horizons = m.horizons() if self.model.reg is not None else []
         H = m.belief_dim
-        self.agent_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates)
-        self.expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates)
-        self.replay_carry = BeliefCarry(r.replay_streams, H, r.tbptt_updates)
-        self.disc_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates)  # GAIL-RR's own recurrent D
-        self.disc_expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates)
+        self.agent_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates, self.device)
+        self.expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates, self.device)
+        self.replay_carry = BeliefCarry(r.replay_streams, H, r.tbptt_updates, self.device)
+        self.disc_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates, self.device)  # GAIL-RR's own recurrent D
+        self.disc_expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates, self.device)
         self.expert_streams = EpisodeStreams(r.num_expert_streams, self.rng)
         self.replay_streams = EpisodeStreams(r.replay_streams, self.rng)
         self.use_replay = self.model.reg is not None and r.replay_episodes > 0
@@ -141,11 +141,12 @@ class Trainer:
         self._reset_envs(seed=cfg.seed * 1000)
 
     # ------------------------------------------------------------ environment state
-    def _reset_envs(self, seed: int) -> None:
+    def _reset_envs(self, seed: int, update_rms: bool = True) -> None:
         n = self.cfg.rollout.num_envs
         obs, _ = self.envs.reset(seed=[seed + i for i in range(n)])
         self.obs = obs.astype(np.float32)
-        self.obs_rms.update(self.obs)
+        if update_rms:
+            self.obs_rms.update(self.obs)
         self.prev_act = np.zeros((n, self.act_dim), np.float32)
         self.prev_obs = np.zeros_like(self.obs)
         self.first = np.ones(n, np.float32)
@@ -158,6 +159,9 @@ class Trainer:
         self.disc_carry.hist.clear()
         self.h_live = torch.zeros_like(self.agent_carry.h)
         self.agent_obs_stack = ObsStack(n, self.obs_dim, self.stack) if self.stack > 1 else None
+
+    def _t(self, x) -> torch.Tensor:
+        return torch.as_tensor(x, device=self.device)
 
     def norm(self, x: np.ndarray) -> np.ndarray:
         c = self.cfg.rollout.obs_clip
@@ -174,13 +178,13 @@ class Trainer:
         h = self.h_live
         for t in range(c):
             on = self.norm(self.obs)
-            on_t = torch.as_tensor(on)
-            first_t = torch.as_tensor(self.first)
+            on_t = self._t(on)
+            first_t = self._t(self.first)
             if model.belief is not None:
-                h = model.belief.step(on_t, torch.as_tensor(self.prev_act), h, first_t)
+                h = model.belief.step(on_t, self._t(self.prev_act), h, first_t)
             on_in = self.agent_obs_stack.push(on, self.first) if self.agent_obs_stack is not None else on
-            feats = model.features(h, torch.as_tensor(on_in), False)
-            act = model.actor.sample(feats, generator=self.gen).numpy()
+            feats = model.features(h, self._t(on_in), False)
+            act = model.actor.sample(feats, generator=self.gen).cpu().numpy()
             nxt, rew, term, trunc, info = self.envs.step(np.clip(act, self.act_low, self.act_high))
             nxt = nxt.astype(np.float32)
             done = term | trunc
@@ -218,16 +222,16 @@ class Trainer:
             self.obs_rms.update(nxt)
         self.agent_steps += c * B
         # bootstrap values: V(b_c, o_c), and V at the final observation of time-limit ends
-        on = torch.as_tensor(self.norm(self.obs))
+        on = self._t(self.norm(self.obs))
         if model.belief is not None:
-            h_next = model.belief.step(on, torch.as_tensor(self.prev_act), h, torch.as_tensor(self.first))
+            h_next = model.belief.step(on, self._t(self.prev_act), h, self._t(self.first))
         else:
             h_next = h
         self.h_live = h  # b_{c-1}: the next rollout starts by stepping from it
         on_in = on
         if self.agent_obs_stack is not None:
             past = self.agent_obs_stack.past * (1 - self.first)[:, None, None]
-            on_in = torch.as_tensor(np.concatenate([on.numpy()[:, None], past], 1).reshape(len(on), -1))
+            on_in = self._t(np.concatenate([on.cpu().numpy()[:, None], past], 1).reshape(len(on), -1))
         last_v = model.critic(model.features(h_next, on_in, False)).squeeze(-1)
         boot = np.zeros((c, B), np.float32)
         if self.cfg.loss.bootstrap_truncation:
@@ -235,20 +239,20 @@ class Trainer:
             if tr.any():
                 # the belief after the final observation: one more step from b_t
                 for t, i in zip(*np.nonzero(tr)):
-                    fo = torch.as_tensor(self.norm(buf["next_obs"][t][i][None]))
+                    fo = self._t(self.norm(buf["next_obs"][t][i][None]))
                     fo_in = fo
                     if self.stack > 1:  # the final observation on top of the stack that acted at t
                         prev = buf["obs_in"][t][i][None, : (self.stack - 1) * self.obs_dim]
-                        fo_in = torch.cat([fo, torch.as_tensor(prev)], -1)
+                        fo_in = torch.cat([fo, self._t(prev)], -1)
                     if model.belief is not None:
                         bt = self._belief_at(buf, t, i)
-                        bf = model.belief.step(fo, torch.as_tensor(buf["act"][t][i][None]), bt, torch.zeros(1))
+                        bf = model.belief.step(fo, self._t(buf["act"][t][i][None]), bt, torch.zeros(1, device=self.device))
                     else:
-                        bf = torch.zeros(1, 0)
+                        bf = torch.zeros(1, 0, device=self.device)
                     boot[t, i] = float(model.critic(model.features(bf, fo_in, False)).squeeze())
         batch = {k: np.asarray(v, np.float32) for k, v in buf.items() if k not in ("trunc_boot",)}
         batch["trunc_boot"] = boot
-        batch["last_v"] = last_v.numpy()
+        batch["last_v"] = last_v.cpu().numpy()
         return batch
 
     def _belief_at(self, buf, t, i):
@@ -256,8 +260,8 @@ class Trainer:
         m = self.model
         h = self.agent_carry.h[i:i + 1]
         for s in range(t + 1):
-            h = m.belief.step(torch.as_tensor(buf["obs"][s][i][None]), torch.as_tensor(buf["prev_act"][s][i][None]), h,
-                              torch.as_tensor(buf["first"][s][i][None]))
+            h = m.belief.step(self._t(buf["obs"][s][i][None]), self._t(buf["prev_act"][s][i][None]), h,
+                              self._t(buf["first"][s][i][None]))
         return h
 
     def _onestep_windows(self, b: dict) -> dict:
@@ -265,7 +269,8 @@ class Trainer:
         f = lambda x: x.reshape(-1, *x.shape[2:])
         return {"fut_acts": f(b["act"])[:, None], "past_acts": f(b["prev_act"])[:, None],
                 "fwd_obs": f(b["next_obs"]), "inv_obs": f(b["prev_obs"]),
-                "fwd_mask": torch.ones(f(b["first"]).shape[0], dtype=torch.bool), "inv_mask": f(b["first"]) < 0.5}
+                "fwd_mask": torch.ones(f(b["first"]).shape[0], dtype=torch.bool, device=self.device),
+                "inv_mask": f(b["first"]) < 0.5}
 
     def _reg_target(self):
         if self.cfg.model.reg_space == "encoding":
@@ -302,7 +307,7 @@ class Trainer:
         if model.belief is not None:
             b = self.expert_carry.unroll(model.belief, ex["obs"], ex["prev_act"], ex["first"])
         else:
-            b = torch.zeros(*ex["obs"].shape[:2], 0)
+            b = torch.zeros(*ex["obs"].shape[:2], 0, device=self.device)
         loss = -model.actor.log_prob(model.features(b, ex["obs_in"], False), ex["act"]).mean()
         self._check_finite(loss, {"bc_loss": loss.item()})
         self.model_opt.zero_grad(set_to_none=True)
@@ -331,8 +336,8 @@ class Trainer:
             b_ag = self.agent_carry.unroll(model.belief, ag["obs"], ag["prev_act"], ag["first"])
             b_ex = self.expert_carry.unroll(model.belief, ex["obs"], ex["prev_act"], ex["first"])
         else:
-            b_ag = torch.zeros(c, r.num_envs, 0)
-            b_ex = torch.zeros(c, r.num_expert_streams, 0)
+            b_ag = torch.zeros(c, r.num_envs, 0, device=self.device)
+            b_ex = torch.zeros(c, r.num_expert_streams, 0, device=self.device)
         if model.disc_belief is not None:
             db_ag = self.disc_carry.unroll(model.disc_belief, ag["obs"], ag["prev_act"], ag["first"])
             db_ex = self.disc_expert_carry.unroll(model.disc_belief, ex["obs"], ex["prev_act"], ex["first"])
@@ -346,8 +351,8 @@ class Trainer:
         logit_ex = model.disc(x_ex, ex["act"])
         with torch.no_grad():
             reward = L.gail_reward(logit_ag, lc.reward_eps)
-        lab_ag = L.soft_labels(logit_ag.numel(), *lc.agent_label, generator=self.gen).view_as(logit_ag)
-        lab_ex = L.soft_labels(logit_ex.numel(), *lc.expert_label, generator=self.gen).view_as(logit_ex)
+        lab_ag = L.soft_labels(logit_ag.numel(), *lc.agent_label, generator=self.gen).to(self.device).view_as(logit_ag)
+        lab_ex = L.soft_labels(logit_ex.numel(), *lc.expert_label, generator=self.gen).to(self.device).view_as(logit_ex)
         d_bce = L.disc_bce(logit_ag, logit_ex, lab_ag, lab_ex)
         acc_ag, acc_ex = L.disc_accuracy(logit_ag.detach(), logit_ex.detach())
         self.disc_opt.zero_grad(set_to_none=True)
@@ -360,7 +365,8 @@ class Trainer:
         logp = model.actor.log_prob(feats, ag["act"])
         rew = reward + lc.gamma * ag["trunc_boot"]
         adv, ret = L.gae(rew, values.detach(), ag["last_v"], ag["nonterminal"], lc.gamma, lc.gae_lambda)
-        a2c, stats = L.a2c_loss(logp, values, adv, ret, lc.value_coef)
+        entropy = model.actor.entropy(feats) if lc.entropy_coef else None
+        a2c, stats = L.a2c_loss(logp, values, adv, ret, lc.value_coef, entropy, lc.entropy_coef)
         total = a2c
         stats.update(disc_loss=d_bce.item(), disc_acc_agent=acc_ag, disc_acc_expert=acc_ex,
                      gail_reward=reward.mean().item())
@@ -471,7 +477,10 @@ class Trainer:
         saved, now = s["config"], self.cfg.to_dict()
         diff = [f"{sec}.{k}: {saved[sec][k]!r} in the checkpoint, {now[sec][k]!r} now"
                 for sec in ("model", "loss", "optim", "rollout") for k in now[sec] if saved[sec].get(k) != now[sec][k]]
-        diff += [f"{k}: {saved[k]!r} in the checkpoint, {now[k]!r} now" for k in ("algo", "task", "seed") if saved[k] != now[k]]
+        diff += [f"{k}: {saved[k]!r} in the checkpoint, {now[k]!r} now" for k in ("algo", "task", "seed", "demos_path")
+                 if saved.get(k) != now[k]]
+        if saved["run"]["timesteps"] != now["run"]["timesteps"]:  # the learning-rate schedule depends on it
+            diff.append(f"run.timesteps: {saved['run']['timesteps']} in the checkpoint, {now['run']['timesteps']} now")
         if diff:
             raise ValueError(f"--resume with a different configuration than the run in {path.parent}: " + "; ".join(diff))
         self.model.load_state_dict(s["model"])
@@ -496,7 +505,7 @@ class Trainer:
         self.episode_returns = deque(s["episode_returns"], maxlen=100)
         self.evals = s["evals"]
         # Environments cannot be checkpointed mid-episode: they restart, seeded from the update count.
-        self._reset_envs(seed=self.cfg.seed * 1000 + 7919 * self.update)
+        self._reset_envs(seed=self.cfg.seed * 1000 + 7919 * self.update, update_rms=False)
 
     # ------------------------------------------------------------ the loop
     def train(self, resume: bool = False) -> dict:

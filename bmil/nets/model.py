@@ -6,6 +6,8 @@ baselines (GAIL, GAIL-RF, GAIL-RR, ...) are the same classes configured differen
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -63,11 +65,15 @@ class Actor(nn.Module):
         mean, log_std = self(x)
         return gaussian_log_prob(mean, log_std, a)
 
+    def entropy(self, x):
+        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum().expand(x.shape[:-1])
+
     def sample(self, x, deterministic: bool = False, generator: torch.Generator | None = None):
         mean, log_std = self(x)
         if deterministic:
             return mean
-        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        # the noise comes from a CPU generator (seeded, device-independent), then moves to the device
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)
         return mean + log_std.exp() * noise
 
 
