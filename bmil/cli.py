@@ -207,6 +207,13 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"bmil: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:
+        from bmil.algos.trainer import NonFiniteError
+
+        if not isinstance(e, NonFiniteError):
+            raise
+        print(f"bmil: training stopped: {e}", file=sys.stderr)
+        return 3
     return 0
 
 

@@ -149,3 +149,20 @@ def test_resume_refuses_a_different_config(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="cannot read checkpoint"):
         tr.load_checkpoint(tmp_path / "checkpoint.pt")
+
+
+def test_sigterm_writes_a_checkpoint_and_exits_cleanly(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "--task", TASK, "--timesteps", "100000", "--out", str(out), "--no-progress", "--eval-every", "0",
+            "--set", "run.log_every=1", "--set", "rollout.num_envs=4", "--set", "rollout.num_expert_streams=2",
+            "--set", "rollout.num_demos=5"]
+    p = subprocess.Popen(_cli(*args), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 5):
+        time.sleep(0.2)
+    p.send_signal(signal.SIGTERM)
+    stdout, _ = p.communicate(timeout=120)
+    assert p.returncode == 0, stdout
+    assert "checkpoint written to" in stdout and "--resume" in stdout
+    saved = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert saved["counters"]["agent_steps"] > 0 and not (out / "summary.json").exists()

@@ -21,6 +21,7 @@ import os
 import pickle
 import random
 import signal
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -541,7 +542,11 @@ class Trainer:
         bar = tqdm(total=run.timesteps, initial=self._progress(), unit="step", disable=not run.progress,
                    dynamic_ncols=True, smoothing=0.05)
         stop = {"now": False}
-        old = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+        # SIGTERM and Ctrl-C finish the current update, write a checkpoint and exit cleanly
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():  # signals can only be set there
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                handlers[sig] = signal.signal(sig, lambda *_: stop.update(now=True))
         try:
             while self._progress() < run.timesteps and not stop["now"]:
                 lr = self._set_lr()
@@ -579,11 +584,13 @@ class Trainer:
                     self.save_checkpoint()
                     last_ckpt = time.time()
         finally:
-            signal.signal(signal.SIGTERM, old)
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
             bar.close()
         self.save_checkpoint()
         if stop["now"]:
-            print(f"stopped by SIGTERM at agent step {self.agent_steps}; resume with --resume")
+            print(f"stopped at agent step {self.agent_steps}; checkpoint written to {self.out / CKPT}; "
+                  f"continue with the same command and --resume")
             writer.close()
             return {}
         summary = self.finish()
