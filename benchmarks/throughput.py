@@ -57,13 +57,11 @@ def demos_for(task: str, tmp: Path) -> str | None:
     return str(path)
 
 
-def limit(task: str, num_envs: int, seconds: float) -> float:
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+def limit(task: str, num_envs: int, seconds: float, backend: str = "gymnasium") -> float:
+    from bmil.envs.vector import make_vector_env
 
-    from bmil.envs import env_id
-
-    envs = SyncVectorEnv([lambda: gym.make(env_id(task)) for _ in range(num_envs)], autoreset_mode=AutoresetMode.SAME_STEP)
-    envs.reset(seed=0)
+    envs = make_vector_env(task, num_envs, 0, backend)
+    envs.reset(seed=list(range(num_envs)))
     rng = np.random.default_rng(0)
     low, high = envs.single_action_space.low, envs.single_action_space.high
     acts = rng.uniform(low, high, (256, num_envs) + low.shape).astype(np.float32)
@@ -76,6 +74,7 @@ def limit(task: str, num_envs: int, seconds: float) -> float:
 
 def trainer_rate(algo: str, task: str, seconds: float, demos: str | None, warmup_episodes: int = 32,
                  sets: list[str] = ()) -> dict:
+    """Agent steps/s of the trainer's iterations, after the replay streams are live."""
     from bmil.algos.presets import make_config, override
     from bmil.algos.trainer import Trainer
 
@@ -156,6 +155,7 @@ def main() -> None:
     p.add_argument("--no-peer", action="store_true")
     p.add_argument("--no-memory", action="store_true")
     p.add_argument("--memory-task", default="Humanoid-P")
+    p.add_argument("--env-backend", default="gymnasium", choices=["gymnasium", "envpool"])
     p.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--demos", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -172,9 +172,11 @@ def main() -> None:
     demos = demos_for(a.task, tmp)
     res = {"task": a.task, "num_envs": a.num_envs, "seconds": a.seconds, "commit": git_commit(),
            "demos": "shipped" if demos is None else "random-action stand-in", "cpus": os.cpu_count()}
-    res["limit_steps_per_s"] = limit(a.task, a.num_envs, a.seconds)
-    res["bmil_steps_per_s"] = trainer_rate("bmil", a.task, a.seconds, demos)["steps_per_s"]
-    res["gail_steps_per_s"] = trainer_rate("gail", a.task, a.seconds, demos)["steps_per_s"]
+    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}"]
+    res["env_backend"] = a.env_backend
+    res["limit_steps_per_s"] = limit(a.task, a.num_envs, a.seconds, a.env_backend)
+    res["bmil_steps_per_s"] = trainer_rate("bmil", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
+    res["gail_steps_per_s"] = trainer_rate("gail", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
     res["peer_steps_per_s"] = None if a.no_peer else peer_rate(a.task, a.num_envs, a.seconds)
     res["peer"] = "sb3-contrib RecurrentPPO (MlpLstmPolicy, n_steps=32)"
     res["bmil_vs_limit"] = res["bmil_steps_per_s"] / res["limit_steps_per_s"]
@@ -190,7 +192,7 @@ def main() -> None:
     if a.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{a.task}, {a.num_envs} environments, {a.seconds:.0f} s each, commit {res['commit'][:12]}")
+        print(f"{a.task}, {a.num_envs} environments ({a.env_backend}), {a.seconds:.0f} s each, commit {res['commit'][:12]}")
         print(f"  limit (random actions)  {res['limit_steps_per_s']:9.0f} steps/s")
         print(f"  BMIL (full loop)        {res['bmil_steps_per_s']:9.0f} steps/s  ({res['bmil_vs_limit']:.2f} of the limit)")
         print(f"  GAIL (same trainer)     {res['gail_steps_per_s']:9.0f} steps/s  ({res['gail_vs_limit']:.2f} of the limit)")

@@ -83,3 +83,43 @@ def test_generic_wrapper_from_indices_and_blocks():
         PartialObservation(gym.make("Pendulum-v1"), indices=[0, 5])
     with pytest.raises(ValueError, match="no observation_structure"):
         PartialObservation(gym.make("Pendulum-v1"), view="P")
+
+
+@pytest.mark.parametrize("name", ["Hopper", "HalfCheetah", "Walker2d", "InvertedDoublePendulum", "InvertedPendulum"])
+def test_envpool_matches_gymnasium(name):
+    """Same v5 dynamics and observations, from the same (noise-free) initial state."""
+    ep = pytest.importorskip("envpool")
+    pool = ep.make_gymnasium(f"{name}-v5", num_envs=1, seed=0, reset_noise_scale=0.0)
+    ref = gym.make(f"{name}-v5", reset_noise_scale=0.0)
+    o, _ = pool.reset()
+    r_o, _ = ref.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        np.testing.assert_allclose(o[0], r_o, atol=1e-8)
+        a = rng.uniform(-0.4, 0.4, ref.action_space.shape)
+        o, r, term, trunc, _ = pool.step(a[None])
+        r_o, rr, rterm, rtrunc, _ = ref.step(a)
+        assert abs(r[0] - rr) < 1e-5 and bool(term[0]) == rterm
+        if rterm:
+            break
+
+
+def test_envpool_vector_env_masks_and_resets():
+    pytest.importorskip("envpool")
+    from bmil.envs.vector import EnvpoolVec
+
+    v = EnvpoolVec("Hopper-P", 3, seed=0)
+    obs, _ = v.reset()
+    assert obs.shape == (3, 5) and obs.dtype == np.float32
+    seen_done = False
+    for _ in range(200):
+        obs, r, term, trunc, info = v.step(np.ones((3, 3)))
+        if (term | trunc).any():
+            i = int(np.flatnonzero(term | trunc)[0])
+            assert info["final_obs"][i].shape == (5,)
+            assert abs(obs[i][0] - 1.25) < 0.05  # the new episode starts standing (z ~ 1.25)
+            seen_done = True
+            break
+    assert seen_done
+    with pytest.raises(ValueError, match="envpool backend is not available for Ant"):
+        EnvpoolVec("Ant-P", 2, seed=0)

@@ -166,3 +166,11 @@ def test_sigterm_writes_a_checkpoint_and_exits_cleanly(tmp_path):
     assert "checkpoint written to" in stdout and "--resume" in stdout
     saved = torch.load(out / "checkpoint.pt", weights_only=False)
     assert saved["counters"]["agent_steps"] > 0 and not (out / "summary.json").exists()
+
+
+def test_envpool_backend_trains(tmp_path):
+    pytest.importorskip("envpool")
+    tr = Trainer(small_config(**{"rollout.env_backend": "envpool"}), tmp_path)
+    for _ in range(3):
+        stats = tr._iteration()
+    assert tr.agent_steps == 3 * 4 * 5 and np.isfinite(stats["policy_loss"])

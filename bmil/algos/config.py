@@ -91,6 +91,10 @@ class RolloutConfig:
     offpolicy_updates: int = 1  # per on-policy update
     tbptt_updates: int = 1  # re-run the GRU over this many stored updates (the 2018 code: 10)
     obs_clip: float = 10.0
+    # "gymnasium" (SyncVectorEnv) or "envpool" (EnvPool's C++ pool, faster; for the tasks whose
+    # EnvPool dynamics match Gymnasium's, see bmil.envs.vector.ENVPOOL_TASKS). Evaluation always
+    # runs on Gymnasium.
+    env_backend: str = "gymnasium"
 
 
 @dataclass

@@ -26,10 +26,8 @@ import time
 from collections import deque
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 import bmil  # noqa: F401  (registers the tasks)
@@ -38,6 +36,7 @@ from bmil.algos.config import TrainConfig, paper_timesteps
 from bmil.algos.streams import EpisodeReplay, EpisodeStreams, ObsStack, to_torch
 from bmil.data import load_demos
 from bmil.envs import env_id, parse_task
+from bmil.envs.vector import make_vector_env
 from bmil.nets.model import BMILModel
 from bmil.utils.io import atomic_write, git_commit, write_json
 
@@ -89,8 +88,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.envs = SyncVectorEnv([lambda: gym.make(self.env_id) for _ in range(r.num_envs)],
-                                  autoreset_mode=AutoresetMode.SAME_STEP)
+        self.envs = make_vector_env(cfg.task, r.num_envs, cfg.seed * 1000, r.env_backend)
         self.obs_dim = self.envs.single_observation_space.shape[0]
         self.act_dim = self.envs.single_action_space.shape[0]
         self.act_low = self.envs.single_action_space.low
