@@ -368,7 +368,7 @@ class Trainer:
         a2c, stats = L.a2c_loss(logp, values, adv, ret, lc.value_coef, entropy, lc.entropy_coef)
         total = a2c
         stats.update(disc_loss=d_bce.item(), disc_acc_agent=acc_ag, disc_acc_expert=acc_ex,
-                     gail_reward=reward.mean().item())
+                     gail_reward=reward.mean().item(), policy_std=model.actor.log_std.exp().mean().item())
 
         # ---- L^IM: D's loss with the belief attached (D itself frozen here)
         if model.belief is not None and not agnostic and model.cfg.disc_reads_belief and lc.imitation_coef:
