@@ -160,6 +160,11 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
                      policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
     stop_at = cfg.stop_at(spec.expert_target)
 
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.timesteps, initial=model.num_timesteps, unit="step", disable=not progress,
+               dynamic_ncols=True, smoothing=0.05, desc=spec.name)
+
     class Loop(BaseCallback):
         def __init__(self):
             super().__init__()
@@ -169,6 +174,8 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
 
         def _on_step(self) -> bool:
             n = self.model.num_timesteps
+            if n % 100 == 0:
+                bar.update(n - bar.n)
             if n - self.last_eval >= cfg.eval_every:
                 self.last_eval = n
                 ev = evaluate_policy(self.model.policy, spec.env_id, cfg.eval_episodes, seed=20_000 + n)
@@ -182,9 +189,10 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
                         full = evaluate_policy(self.model.policy, spec.env_id, 20)
                         stop = full["return_mean"] >= stop_at
                         print(f"  20-episode check: {full['return_mean']:.0f}")
+                bar.set_postfix(eval=f"{ev['return_mean']:.0f}", best=f"{state['best_eval']:.0f}", sps=f"{sps:.0f}")
                 if progress:
-                    print(f"[{spec.name}] steps {n} eval {ev['return_mean']:.0f} best {state['best_eval']:.0f} "
-                          f"({sps:.0f} steps/s)", flush=True)
+                    bar.write(f"[{spec.name}] steps {n} eval {ev['return_mean']:.0f} best {state['best_eval']:.0f} "
+                              f"({sps:.0f} steps/s)")
                 if stop:
                     ckpt.save(self.model, state)
                     return False
@@ -194,9 +202,12 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
             return True
 
     remaining = cfg.timesteps - model.num_timesteps
-    if remaining > 0:
-        model.learn(remaining, callback=Loop(), reset_num_timesteps=latest is None, progress_bar=False)
-        ckpt.save(model, state)
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=Loop(), reset_num_timesteps=latest is None, progress_bar=False)
+            ckpt.save(model, state)
+    finally:
+        bar.close()
     policy_cls = type(model.policy)
     best = policy_cls.load(out / "best_policy.pt", device="cpu") if (out / "best_policy.pt").exists() else model.policy
     final = evaluate_policy(best, spec.env_id, 20)
