@@ -76,6 +76,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, out: str | Path):
         self.cfg = cfg
         self.out = Path(out)
+        self.commit = git_commit()  # the code that runs: taken now, not when the run ends
         r, m = cfg.rollout, cfg.model
         if cfg.run.threads:
             torch.set_num_threads(cfg.run.threads)
@@ -461,7 +462,7 @@ class Trainer:
                     "torch": torch.get_rng_state(), "python": random.getstate(), "np_global": np.random.get_state()},
             "counters": {"update": self.update, "agent_steps": self.agent_steps, "episodes_done": self.episodes_done,
                          "elapsed": self.elapsed, "bc_samples": self.bc_samples},
-            "episode_returns": list(self.episode_returns), "evals": self.evals, "commit": git_commit(),
+            "episode_returns": list(self.episode_returns), "evals": self.evals, "commit": self.commit,
         }
 
     def save_checkpoint(self) -> None:
@@ -519,7 +520,7 @@ class Trainer:
         if resume and ck.exists():
             self.load_checkpoint(ck)
             print(f"resumed from {ck} at agent step {self.agent_steps} (update {self.update})")
-        write_json(self.out / "config.json", {"config": self.cfg.to_dict(), "commit": git_commit()})
+        write_json(self.out / "config.json", {"config": self.cfg.to_dict(), "commit": self.commit})
         writer = SummaryWriter(str(self.out / "tb"))
         csv_path = self.out / "metrics.csv"
         fields = None
@@ -625,7 +626,7 @@ class Trainer:
             "train_return_last10": float(np.mean(recent)) if recent else None,
             "expert_return": self.expert_return, "train_seconds": self.elapsed,
             "agent_steps_per_s": self.agent_steps / max(self.elapsed, 1e-9) if not self.bc else None,
-            "commit": git_commit(), "config": self.cfg.to_dict(), "evals": self.evals,
+            "commit": self.commit, "config": self.cfg.to_dict(), "evals": self.evals,
         }
         write_json(self.out / "summary.json", summary)
         print(f"final return ({self.cfg.run.eval_episodes} episodes): stochastic {summary['final_return_mean']:.1f} "

@@ -150,22 +150,37 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
             if s:
                 v = np.array([x["final_return_mean"] for x in s])
                 steps = int(np.mean([x["agent_steps"] for x in s]))
-                cells.append(f"{v.mean():.1f} +- {v.std():.1f}{paper} [{len(s)} seeds, {steps} steps]")
+                spread = f" +- {v.std():.1f}" if len(s) > 1 else ""
+                cells.append(f"{v.mean():.1f}{spread}{paper} [{len(s)} seed{'s' if len(s) > 1 else ''}, {steps} steps]")
             else:
                 cells.append(f"-{paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines += ["", "The paper's own metric, the stochastic policy's return averaged over the last finished training "
+              "episodes (`train_return_last10`), and the deterministic policy's evaluation:", "",
+              "| task | algo | seeds | training episodes (last 10) | deterministic evaluation |", "|---|---|---|---|---|"]
+    for task in tasks:
+        for algo in algos:
+            s = finals.get((task, algo), [])
+            if s:
+                tr = np.array([x["train_return_last10"] for x in s if x.get("train_return_last10") is not None])
+                de = np.array([x["final_return_deterministic_mean"] for x in s])
+                lines.append(f"| {task} | {algo} | {len(s)} | {tr.mean():.1f} | {de.mean():.1f} |" if len(tr) else
+                             f"| {task} | {algo} | {len(s)} | - | {de.mean():.1f} |")
     lines += ["", "Normalized by the expert's return (the demonstrations' mean return):", "",
               "| task | " + " | ".join(algos) + " |", "|---|" + "---|" * len(algos)]
     for task in tasks:
         cells = []
         for algo in algos:
             s = finals.get((task, algo), [])
-            cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.2f}" if s else "-")
+            cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.3f}" if s else "-")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     curves = _curves(runs, tasks, algos, out)
     lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
               "", f"![learning curves]({curves.name})", ""]
     rows, agg = _aggregate(finals, tasks, algos, out)
+    if rows and max(len(v) for v in finals.values()) * len(tasks) < 3:
+        lines += ["## Aggregate over tasks", "", "Skipped: confidence intervals need at least 3 runs per algorithm.", ""]
+        rows = None
     if rows:
         lines += ["## Aggregate over tasks", "",
                   "Expert-normalized final scores, with 95% stratified-bootstrap confidence intervals (rliable).", "",
