@@ -212,7 +212,7 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
     best = policy_cls.load(out / "best_policy.pt", device="cpu") if (out / "best_policy.pt").exists() else model.policy
     final = evaluate_policy(best, spec.env_id, 20)
     final.update(task=spec.name, algo=cfg.algo, train_steps=int(model.num_timesteps), seed=cfg.seed,
-                 commit=git_commit(), config=asdict(cfg))
+                 commit=state.get("commit", "unknown"), eval_commit=git_commit(), config=asdict(cfg))
     write_json(out / "expert.json", final)
     print(f"[{spec.name}] best policy: {final['return_mean']:.1f} +- {final['return_std']:.1f} over 20 episodes")
     return final
