@@ -156,7 +156,10 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
                 cells.append(f"-{paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     lines += ["", "The paper's own metric, the stochastic policy's return averaged over the last finished training "
-              "episodes (`train_return_last10`), and the deterministic policy's evaluation:", "",
+              "episodes (`train_return_last10`), and the deterministic policy's evaluation. On tasks whose episodes "
+              "can end early, the last *finished* training episodes over-represent failures (a failed episode "
+              "finishes sooner), so that column reads lower than the evaluations, which run fixed seeded episodes:",
+              "",
               "| task | algo | seeds | training episodes (last 10) | deterministic evaluation |", "|---|---|---|---|---|"]
     for task in tasks:
         for algo in algos:
