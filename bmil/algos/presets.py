@@ -103,20 +103,22 @@ def _gail_rr(cfg):
     cfg.model.disc_recurrent = True
 
 
+def _cloning(cfg):
+    cfg.loss.objective = "bc"
+    cfg.rollout.num_expert_streams = 32
+    cfg.run.timesteps = 2_000_000  # expert transitions
+
+
 @preset("bc", "behavioural cloning: feed-forward Gaussian policy on o_t, max-likelihood of expert actions")
 def _bc(cfg):
     _gail(cfg)
-    cfg.loss.objective = "bc"
-    cfg.rollout.num_expert_streams = 32
-    cfg.run.timesteps = 2_000_000
+    _cloning(cfg)
 
 
 @preset("bc-rnn", "behavioural cloning with a recurrent (GRU) policy over (o_t, a_{t-1})")
 def _bc_rnn(cfg):
     _no_belief_sharing(cfg)
-    cfg.loss.objective = "bc"
-    cfg.rollout.num_expert_streams = 32
-    cfg.run.timesteps = 2_000_000
+    _cloning(cfg)
 
 
 def make_config(algo: str, task: str, seed: int = 0, **run) -> TrainConfig:
