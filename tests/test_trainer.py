@@ -1,5 +1,4 @@
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -35,7 +34,7 @@ def test_same_seed_same_first_updates(tmp_path):
     a, b = Trainer(small_config(), tmp_path / "a"), Trainer(small_config(), tmp_path / "b")
     c = Trainer(small_config(seed=1), tmp_path / "c")
     for _ in range(3):
-        sa, sb, sc = a._iteration(), b._iteration(), c._iteration()
+        sa, sb, _ = a._iteration(), b._iteration(), c._iteration()
     assert sa == sb
     for pa, pb in zip(a.model.parameters(), b.model.parameters()):
         torch.testing.assert_close(pa, pb, rtol=0, atol=0)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import pickle
 import random
 import signal
@@ -172,7 +171,7 @@ class Trainer:
     def _rollout(self) -> dict:
         r, model = self.cfg.rollout, self.model
         c, B = r.rollout_len, r.num_envs
-        keys = ("obs", "obs_in", "act", "prev_act", "first", "next_obs", "prev_obs", "true_rew", "nonterminal", "trunc_boot")
+        keys = ("obs", "obs_in", "act", "prev_act", "first", "next_obs", "prev_obs", "nonterminal")
         buf = {k: [] for k in keys}
         truncated_any = []
         h = self.h_live
@@ -199,7 +198,6 @@ class Trainer:
             buf["first"].append(self.first.copy())
             buf["next_obs"].append(real_next)
             buf["prev_obs"].append(self.prev_obs.copy())
-            buf["true_rew"].append(rew)
             buf["nonterminal"].append((~done).astype(np.float32))
             truncated_any.append(trunc & ~term)
             self.ep_ret += rew
@@ -250,7 +248,7 @@ class Trainer:
                     else:
                         bf = torch.zeros(1, 0, device=self.device)
                     boot[t, i] = float(model.critic(model.features(bf, fo_in, False)).squeeze())
-        batch = {k: np.asarray(v, np.float32) for k, v in buf.items() if k not in ("trunc_boot",)}
+        batch = {k: np.asarray(v, np.float32) for k, v in buf.items()}
         batch["trunc_boot"] = boot
         batch["last_v"] = last_v.cpu().numpy()
         return batch
@@ -612,7 +610,9 @@ class Trainer:
 
     def finish(self) -> dict:
         """Final evaluation, final weights and summary.json."""
-        ev = self._eval_and_record()
+        last = self.evals[-1] if self.evals else None
+        # the periodic evaluation may already have run at this very step
+        ev = last if last is not None and last["agent_steps"] == self.agent_steps else self._eval_and_record()
         save_policy(self.out / "model.pt", self)
         recent = list(self.episode_returns)[-10:]
         summary = {

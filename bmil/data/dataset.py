@@ -152,7 +152,7 @@ def check_obs_dim(demos: Demonstrations, task: str) -> None:
             f"of size {expected} (its partially observed view is cut from them at load time)")
 
 
-def _first_nonfinite(arr: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> tuple[int, int]:
+def _first_nonfinite(arr: np.ndarray, starts: np.ndarray) -> tuple[int, int]:
     bad = np.flatnonzero(~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1))[0]
     ep = int(np.searchsorted(starts, bad, side="right") - 1)
     return ep, int(bad - starts[ep])
@@ -178,7 +178,7 @@ def validate(d: Demonstrations, source: str) -> None:
     for k, starts in (("observations", d._obs_starts()), ("actions", d._act_starts()), ("rewards", d._act_starts())):
         arr = getattr(d, k)
         if not np.isfinite(arr).all():
-            ep, t = _first_nonfinite(arr, starts, L + (1 if k == "observations" else 0))
+            ep, t = _first_nonfinite(arr, starts)
             raise DatasetError(f"{source}: non-finite value (NaN or inf) in '{k}' at episode {ep}, step {t}")
 
 

@@ -39,7 +39,6 @@ def register_all() -> None:
             gid = f"bmil/{name}-{view}-v5"
             if gid in gym.registry:
                 continue
-            base = gym.spec(spec.env_id)
             gym.register(
                 id=gid,
                 entry_point="bmil.envs:make_partial",
