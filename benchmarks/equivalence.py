@@ -26,7 +26,8 @@ def run(task: str, updates: int, algo: str) -> dict:
         tr = Trainer(cfg, d)
         # replay streams go live after 32 episodes; fill it from the run itself first
         rows = [tr._iteration() for _ in range(updates)]
-        params = float(sum(p.double().sum() for p in tr.model.parameters()))
+        with torch.no_grad():
+            params = float(sum(p.double().sum() for p in tr.model.parameters()))
     return {"task": task, "algo": algo, "updates": updates, "param_sum": params,
             "stats": {k: [r.get(k) for r in rows] for k in rows[-1]}}
 

@@ -17,9 +17,11 @@ def test_expert_train_checkpoints_and_resumes(tmp_path):
     assert read_json(ck / "state.json")["evals"][-1]["steps"] == 300
     with pytest.raises(FileExistsError, match="--resume"):
         train_expert(cfg, tmp_path, progress=False)
-    cfg.timesteps = 500
+    # resuming trains longer with the run's own algorithm, whatever the given config says
+    cfg.timesteps, cfg.algo = 500, "tqc"
     res = train_expert(cfg, tmp_path, resume=True, progress=False)
     assert res["train_steps"] == 500
+    assert read_json(_Checkpointer(tmp_path).latest() / "state.json")["config"]["algo"] == "sac"
     latest = _Checkpointer(tmp_path).latest()
     assert latest.name == "ckpt-000000500" and not (tmp_path / "ckpt-000000300").exists()
     assert [e["steps"] for e in read_json(latest / "state.json")["evals"]] == [100, 200, 300, 400, 500]

@@ -173,3 +173,29 @@ def test_envpool_backend_trains(tmp_path):
     for _ in range(3):
         stats = tr._iteration()
     assert tr.agent_steps == 3 * 4 * 5 and np.isfinite(stats["policy_loss"])
+
+
+@pytest.mark.parametrize("K", [1, 3])
+def test_joint_unroll_equals_one_unroll_per_group(K):
+    """Agent and expert streams share GRU calls; each group's beliefs and carried state are those of
+    its own unroll, over TBPTT histories of K windows, also when the histories differ in length."""
+    from bmil.algos.trainer import BeliefCarry
+    from bmil.nets.model import Belief
+
+    torch.manual_seed(0)
+    belief = Belief(3, 2, hidden=16)
+    T, sizes = 4, (5, 2)
+    joint = [BeliefCarry(B, 16, K) for B in sizes]
+    alone = [BeliefCarry(B, 16, K) for B in sizes]
+    for it in range(K + 2):
+        if it == 2:  # a resume clears the agent's history only
+            joint[0].hist.clear()
+            alone[0].hist.clear()
+        data = [(torch.randn(T, B, 3), torch.randn(T, B, 2), (torch.rand(T, B) < 0.3).float()) for B in sizes]
+        b = BeliefCarry.unroll_many(belief, joint, *zip(*data))
+        parts = [c.unroll(belief, *d) for c, d in zip(alone, data)]
+        assert b.shape == (T, sum(sizes), 16)
+        torch.testing.assert_close(b, torch.cat(parts, 1))
+        for j, a in zip(joint, alone):
+            torch.testing.assert_close(j.h, a.h)
+            assert len(j.hist) == len(a.hist)

@@ -75,10 +75,11 @@ def window_targets(obs: np.ndarray, act: np.ndarray, steps: np.ndarray, n: int) 
     """
     T = act.shape[0]
     steps = np.asarray(steps, np.int64)
-    pad_a = np.concatenate([np.zeros((n, act.shape[1]), act.dtype), act, np.zeros((n, act.shape[1]), act.dtype)])
-    win = np.lib.stride_tricks.sliding_window_view(pad_a, n, axis=0).transpose(0, 2, 1)  # win[j] = pad_a[j:j+n]
-    fut_acts = win[steps + n]  # a_s .. a_{s+n-1}
-    past_acts = win[steps]  # a_{s-n} .. a_{s-1}
+    fut = steps[:, None] + np.arange(n)  # a_s .. a_{s+n-1}
+    past = fut - n  # a_{s-n} .. a_{s-1}
+    # gather only the rows needed (not a padded copy of the whole episode); zeros outside it
+    fut_acts = np.where((fut < T)[..., None], act[np.minimum(fut, T - 1)], 0).astype(act.dtype, copy=False)
+    past_acts = np.where((past >= 0)[..., None], act[np.maximum(past, 0)], 0).astype(act.dtype, copy=False)
     fwd_mask = steps + n <= T
     inv_mask = steps - n >= 0
     fwd_obs = obs[np.minimum(steps + n, T)] * fwd_mask[:, None]
@@ -94,24 +95,28 @@ def masked_mse(pred, target, mask):
     return (per * m).sum() / m.sum().clamp(min=1.0)
 
 
-def regularizer_losses(model, b, w: dict, n: int, target_fn) -> dict:
+def regularizer_losses(model, b, w: dict, n: int, target_fn, groups: dict | None = None) -> dict:
     """Forward, inverse and action losses of horizon n for beliefs b (N, H).
 
     ``w`` holds torch tensors of :func:`window_targets` (observations already normalized);
     ``target_fn`` maps normalized observations to the regression target (identity, or the
-    detached encoder in encoding-space mode).
+    detached encoder in encoding-space mode). With ``groups`` (name -> boolean row mask) the
+    decoders run once over all rows and each group gets its own losses: {name: {term: loss}}.
     """
-    reg, key, out = model.reg, str(n), {}
+    reg, key = model.reg, str(n)
     if n == 1:
         fut_code = model.belief.act_enc(w["fut_acts"][:, 0])
         past_code = model.belief.act_enc(w["past_acts"][:, 0])
     else:
         fut_code = reg.fut_enc[key](w["fut_acts"]) if key in reg.fut_enc else None
         past_code = reg.past_enc[key](w["past_acts"]) if key in reg.past_enc else None
+    preds = {}  # term -> (prediction, target, mask)
     if key in reg.fwd:
-        out[f"forward_{n}"] = masked_mse(reg.fwd[key](torch.cat([b, fut_code], -1)), target_fn(w["fwd_obs"]), w["fwd_mask"])
+        preds[f"forward_{n}"] = (reg.fwd[key](torch.cat([b, fut_code], -1)), target_fn(w["fwd_obs"]), w["fwd_mask"])
     if key in reg.inv:
-        out[f"inverse_{n}"] = masked_mse(reg.inv[key](torch.cat([b, past_code], -1)), target_fn(w["inv_obs"]), w["inv_mask"])
+        preds[f"inverse_{n}"] = (reg.inv[key](torch.cat([b, past_code], -1)), target_fn(w["inv_obs"]), w["inv_mask"])
     if key in reg.act:
-        out[f"action_{n}"] = masked_mse(reg.act[key](torch.cat([b, w["fwd_obs"]], -1)), w["fut_acts"].flatten(1), w["fwd_mask"])
-    return out
+        preds[f"action_{n}"] = (reg.act[key](torch.cat([b, w["fwd_obs"]], -1)), w["fut_acts"].flatten(1), w["fwd_mask"])
+    if groups is None:
+        return {k: masked_mse(*v) for k, v in preds.items()}
+    return {g: {k: masked_mse(p, t, m & gm) for k, (p, t, m) in preds.items()} for g, gm in groups.items()}

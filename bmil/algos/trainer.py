@@ -54,14 +54,34 @@ class BeliefCarry:
         self.hist: deque = deque(maxlen=K)
 
     def unroll(self, belief, obs, prev_act, first):
-        self.hist.append((self.h, obs, prev_act, first))
-        h0 = self.hist[0][0]
-        if len(self.hist) == 1:
-            b = belief.unroll(obs, prev_act, h0, first)
-        else:
-            b = belief.unroll(torch.cat([x[1] for x in self.hist]), torch.cat([x[2] for x in self.hist]), h0,
-                              torch.cat([x[3] for x in self.hist]))[-obs.shape[0]:]
-        self.h = b[-1].detach()
+        return BeliefCarry.unroll_many(belief, [self], [obs], [prev_act], [first])
+
+    @staticmethod
+    def unroll_many(belief, carries, obs, prev_act, first):
+        """Unroll several groups of streams as one batch, the groups concatenated along the stream
+        axis: rows of a GRU are independent, so this is the same function as one unroll per group,
+        with fewer and larger calls. Returns the beliefs (T, sum of B, H)."""
+        for c, o, a, f in zip(carries, obs, prev_act, first):
+            c.hist.append((c.h, o, a, f))
+        k, T = len(carries[0].hist), obs[0].shape[0]
+        if any(len(c.hist) != k for c in carries):  # histories of unequal length (after a resume): one by one
+            out = []
+            for c in carries:
+                _, o, a, f = c.hist.pop()  # appended again by the one-group call
+                out.append(BeliefCarry.unroll_many(belief, [c], [o], [a], [f]))
+            return torch.cat(out, 1)
+
+        def cat(field):  # (k * T, sum B, ...): the stored windows in time order, the groups side by side
+            per = [torch.cat([c.hist[j][field] for c in carries], 1) if len(carries) > 1 else carries[0].hist[j][field]
+                   for j in range(k)]
+            return torch.cat(per) if k > 1 else per[0]
+
+        h0 = torch.cat([c.hist[0][0] for c in carries]) if len(carries) > 1 else carries[0].hist[0][0]
+        b = belief.unroll(cat(1), cat(2), h0, cat(3))[-T:]
+        i = 0
+        for c in carries:
+            c.h = b[-1, i:i + c.h.shape[0]].detach()
+            i += c.h.shape[0]
         return b
 
     def state(self):
@@ -108,10 +128,11 @@ class Trainer:
                                stack_dim=self.obs_dim * self.stack if self.stack > 1 else None).to(self.device)
         self.expert_obs_stack = ObsStack(r.num_expert_streams, self.obs_dim, self.stack) if self.stack > 1 else None
         self.model_params = self.model.model_parameters()
+        # foreach: the same update as the per-tensor loop, in a few C++ calls instead of ~5 per tensor
         self.model_opt = torch.optim.RMSprop(self.model_params, lr=cfg.optim.lr, alpha=cfg.optim.alpha,
-                                             eps=cfg.optim.eps)
+                                             eps=cfg.optim.eps, foreach=True)
         self.disc_opt = torch.optim.RMSprop(self.model.disc_parameters(), lr=cfg.optim.disc_lr, alpha=cfg.optim.alpha,
-                                            eps=cfg.optim.eps)
+                                            eps=cfg.optim.eps, foreach=True)
         self.obs_rms = RunningMeanStd(shape=(self.obs_dim,))
         self.horizons = m.horizons() if self.model.reg is not None else []
         H = m.belief_dim
@@ -310,7 +331,7 @@ class Trainer:
         self._check_finite(loss, {"bc_loss": loss.item()})
         self.model_opt.zero_grad(set_to_none=True)
         loss.backward()
-        gn = float(torch.nn.utils.clip_grad_norm_(self.model_params, self.cfg.loss.max_grad_norm))
+        gn = float(torch.nn.utils.clip_grad_norm_(self.model_params, self.cfg.loss.max_grad_norm, foreach=True))
         self.model_opt.step()
         self.bc_samples += ex["obs"].shape[0] * ex["obs"].shape[1]
         return {"bc_loss": loss.item(), "grad_norm": gn, "disc_acc_agent": float("nan"), "disc_acc_expert": float("nan")}
@@ -329,24 +350,24 @@ class Trainer:
         ag = to_torch(roll, self.device)
         ex = self._expert_batch()
 
+        # Agent (first B columns) and expert streams go through every network as one batch; the
+        # losses take their own parts, so this is the same computation with half the calls.
+        B = r.num_envs
+        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs", "obs_in", "act", "prev_act", "first")}
+        seqs = [[ag[k], ex[k]] for k in ("obs", "prev_act", "first")]
         # beliefs with gradient over the window
         if model.belief is not None:
-            b_ag = self.agent_carry.unroll(model.belief, ag["obs"], ag["prev_act"], ag["first"])
-            b_ex = self.expert_carry.unroll(model.belief, ex["obs"], ex["prev_act"], ex["first"])
+            b = BeliefCarry.unroll_many(model.belief, [self.agent_carry, self.expert_carry], *seqs)
         else:
-            b_ag = torch.zeros(c, r.num_envs, 0, device=self.device)
-            b_ex = torch.zeros(c, r.num_expert_streams, 0, device=self.device)
+            b = torch.zeros(c, B + r.num_expert_streams, 0, device=self.device)
+        db = None
         if model.disc_belief is not None:
-            db_ag = self.disc_carry.unroll(model.disc_belief, ag["obs"], ag["prev_act"], ag["first"])
-            db_ex = self.disc_expert_carry.unroll(model.disc_belief, ex["obs"], ex["prev_act"], ex["first"])
-        else:
-            db_ag = db_ex = None
+            db = BeliefCarry.unroll_many(model.disc_belief, [self.disc_carry, self.disc_expert_carry], *seqs)
+        b_ag = b[:, :B]
 
         # ---- discriminator: reward before its update, then one update on detached beliefs
-        x_ag = model.disc_features(b_ag, db_ag, ag["obs_in"], detach_belief=True)
-        x_ex = model.disc_features(b_ex, db_ex, ex["obs_in"], detach_belief=True)
-        logit_ag = model.disc(x_ag, ag["act"])
-        logit_ex = model.disc(x_ex, ex["act"])
+        logit = model.disc(model.disc_features(b, db, both["obs_in"], detach_belief=True), both["act"])
+        logit_ag, logit_ex = logit[:, :B], logit[:, B:]
         with torch.no_grad():
             reward = L.gail_reward(logit_ag, lc.reward_eps)
         lab_ag = L.soft_labels(logit_ag.numel(), *lc.agent_label, generator=self.gen).to(self.device).view_as(logit_ag)
@@ -373,26 +394,28 @@ class Trainer:
         if model.belief is not None and not agnostic and model.cfg.disc_reads_belief and lc.imitation_coef:
             for p in model.disc_parameters():
                 p.requires_grad_(False)
-            la = model.disc(model.disc_features(b_ag, db_ag, ag["obs_in"], False), ag["act"], detach_action_encoding=True)
-            le = model.disc(model.disc_features(b_ex, db_ex, ex["obs_in"], False), ex["act"], detach_action_encoding=True)
+            lim = model.disc(model.disc_features(b, db, both["obs_in"], False), both["act"], detach_action_encoding=True)
             for p in model.disc_parameters():
                 p.requires_grad_(True)
-            im = L.belief_imitation_loss(la, le, lab_ag, lab_ex)
+            im = L.belief_imitation_loss(lim[:, :B], lim[:, B:], lab_ag, lab_ex)
             total = total + lc.imitation_coef * im
             stats["imitation_loss"] = im.item()
 
         # ---- 1-step regularizers on on-policy and expert streams
         if model.reg is not None and lc.onpolicy_reg and 1 in self.horizons:
-            tf = self._reg_target()
-            for name, bb, data in (("agent", b_ag, ag), ("expert", b_ex, ex)):
-                terms = L.regularizer_losses(model, bb.reshape(-1, bb.shape[-1]), self._onestep_windows(data), 1, tf)
-                for k, v in terms.items():
+            for k in ("next_obs", "prev_obs"):
+                both[k] = torch.cat([ag[k], ex[k]], 1)
+            is_agent = (torch.arange(b.shape[1], device=self.device) < B).expand(c, -1).reshape(-1)
+            terms = L.regularizer_losses(model, b.reshape(-1, b.shape[-1]), self._onestep_windows(both), 1,
+                                         self._reg_target(), groups={"agent": is_agent, "expert": ~is_agent})
+            for name, group in terms.items():
+                for k, v in group.items():
                     total = total + lc.reg_coef * v
                     stats[f"reg_{name}_{k}"] = v.item()
         self._check_finite(total, stats)
         self.model_opt.zero_grad(set_to_none=True)
         total.backward()
-        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm))
+        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm, foreach=True))
         self.model_opt.step()
 
         # ---- off-policy regularization on replayed agent episodes
@@ -422,7 +445,7 @@ class Trainer:
         self._check_finite(total, stats)
         self.model_opt.zero_grad(set_to_none=True)
         total.backward()
-        torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm, foreach=True)
         self.model_opt.step()
         return stats
 

@@ -132,6 +132,9 @@ class _Checkpointer:
         return final
 
 
+_MODEL_FIELDS = ("task", "algo", "seed", "learning_starts", "buffer_size", "batch_size", "learning_rate", "net_arch")
+
+
 def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progress: bool = True) -> dict:
     """Train (or resume) an expert; returns the 20-episode evaluation of the best policy."""
     from stable_baselines3.common.callbacks import BaseCallback
@@ -139,18 +142,28 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
     torch.set_num_threads(1)  # two experts share this 2-core machine
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    ckpt = _Checkpointer(out)
+    latest = ckpt.latest() if resume else None
+    if latest is not None:
+        # a resumed run keeps what defines its model (the algorithm above all); the schedule
+        # (timesteps, evaluation, checkpoints, stopping) may change, e.g. to train longer
+        saved = read_json(latest / "state.json")["config"]
+        kept = {k: v for k, v in saved.items() if k in _MODEL_FIELDS}
+        changed = [f"{k}={getattr(cfg, k)!r} (run has {v!r})" for k, v in kept.items() if getattr(cfg, k) != v]
+        if changed:
+            print("resuming with the run's own settings; ignored: " + ", ".join(changed))
+        cfg = ExpertConfig(**{**asdict(cfg), **kept})
     spec, _ = parse_task(cfg.task)
     Algo = _algo_class(cfg.algo)
-    ckpt = _Checkpointer(out)
     state = {"config": asdict(cfg), "best_eval": -np.inf, "evals": [], "started": time.time(), "commit": git_commit()}
     env = gym.make(spec.env_id)
-    latest = ckpt.latest() if resume else None
     if resume and latest is None:
         print(f"no checkpoint under {out}; starting fresh")
     if latest is not None:
         model = Algo.load(latest / "model.zip", env=env, device="cpu")
         model.load_replay_buffer(latest / "replay_buffer.pkl")
         state = read_json(latest / "state.json")
+        state["config"] = asdict(cfg)
         print(f"resumed {spec.name} from {latest.name} at {model.num_timesteps} steps")
     else:
         if (out / "LATEST").exists() and not resume:
