@@ -156,6 +156,7 @@ def main() -> None:
     p.add_argument("--no-memory", action="store_true")
     p.add_argument("--memory-task", default="Humanoid-P")
     p.add_argument("--env-backend", default="gymnasium", choices=["gymnasium", "envpool"])
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the trainer (run.threads)")
     p.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--demos", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -164,7 +165,7 @@ def main() -> None:
     import bmil  # noqa: F401
     from bmil.utils.io import git_commit
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.threads)
     if a.memory_child:
         memory_child(a.task, a.demos, 20)
         return
@@ -172,8 +173,8 @@ def main() -> None:
     demos = demos_for(a.task, tmp)
     res = {"task": a.task, "num_envs": a.num_envs, "seconds": a.seconds, "commit": git_commit(),
            "demos": "shipped" if demos is None else "random-action stand-in", "cpus": os.cpu_count()}
-    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}"]
-    res["env_backend"] = a.env_backend
+    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}", f"run.threads={a.threads}"]
+    res["env_backend"], res["threads"] = a.env_backend, a.threads
     res["limit_steps_per_s"] = limit(a.task, a.num_envs, a.seconds, a.env_backend)
     res["bmil_steps_per_s"] = trainer_rate("bmil", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
     res["gail_steps_per_s"] = trainer_rate("gail", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
@@ -192,7 +193,8 @@ def main() -> None:
     if a.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{a.task}, {a.num_envs} environments ({a.env_backend}), {a.seconds:.0f} s each, commit {res['commit'][:12]}")
+        print(f"{a.task}, {a.num_envs} environments ({a.env_backend}), {a.threads} torch thread(s), {a.seconds:.0f} s each, "
+              f"commit {res['commit'][:12]}")
         print(f"  limit (random actions)  {res['limit_steps_per_s']:9.0f} steps/s")
         print(f"  BMIL (full loop)        {res['bmil_steps_per_s']:9.0f} steps/s  ({res['bmil_vs_limit']:.2f} of the limit)")
         print(f"  GAIL (same trainer)     {res['gail_steps_per_s']:9.0f} steps/s  ({res['gail_vs_limit']:.2f} of the limit)")
