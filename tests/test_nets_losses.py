@@ -208,3 +208,32 @@ def test_unroll_equals_stepping():
         h = m.belief.step(obs[t], act[t], h, first[t])
         steps.append(h)
     torch.testing.assert_close(seq, torch.stack(steps), rtol=1e-5, atol=1e-6)
+
+
+def test_stream_windows_match_window_targets():
+    """The batched stream gather gives, step by step, the windows of the per-episode reference."""
+    from bmil.algos.streams import EpisodeStreams
+
+    rng = np.random.default_rng(1)
+    eps = []
+    for e, T in enumerate([1, 2, 4, 7, 13]):
+        obs = rng.normal(size=(T + 1, 3)).astype(np.float32)
+        obs[:, 0], obs[:, 1] = np.arange(T + 1), e  # step and episode id, to find the reference
+        eps.append((obs, rng.normal(size=(T, 2)).astype(np.float32)))
+    s = EpisodeStreams(4, np.random.default_rng(0))
+    for _ in range(12):
+        b = s.next_batch(eps, 5, horizons=[1, 5])
+        for t in range(5):
+            for i in range(4):
+                step, e = int(b["obs"][t, i, 0]), int(b["obs"][t, i, 1])
+                obs, act = eps[e]
+                np.testing.assert_array_equal(b["obs"][t, i], obs[step])
+                np.testing.assert_array_equal(b["act"][t, i], act[step])
+                np.testing.assert_array_equal(b["next_obs"][t, i], obs[step + 1])
+                assert b["first"][t, i] == (step == 0)
+                np.testing.assert_array_equal(b["prev_act"][t, i], act[step - 1] if step else 0)
+                np.testing.assert_array_equal(b["prev_obs"][t, i], obs[step - 1] if step else 0)
+                for n in (1, 5):
+                    ref = L.window_targets(obs, act, np.array([step]), n)
+                    for k, v in ref.items():
+                        np.testing.assert_array_equal(b[f"win{n}"][k][t, i], v[0].astype(np.float32), err_msg=k)

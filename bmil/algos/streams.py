@@ -7,7 +7,6 @@ from collections import deque
 import numpy as np
 import torch
 
-from bmil.algos.losses import window_targets
 
 
 class EpisodeReplay:
@@ -46,40 +45,56 @@ class EpisodeStreams:
         return source[int(self.rng.integers(len(source)))]
 
     def next_batch(self, source, c: int, horizons: list[int] = ()) -> dict:
-        """The next c steps of every stream as (c, B, ...) arrays, with regularizer windows."""
-        segs = []  # (window offset t, stream i, obs, act, steps)
+        """The next c steps of every stream as (c, B, ...) arrays, with regularizer windows.
+
+        Each piece of an episode a stream walks through is copied once, with P steps of context on
+        either side (zeros outside the episode), into a slab; every array of the batch is then one
+        gather from the stacked slabs. Same values as :func:`bmil.algos.losses.window_targets`."""
+        segs = []  # (window offset t, stream i, episode, first step s0, steps m)
         for i in range(self.B):
             t = 0
             while t < c:
                 if self.cur[i] is None or self.pos[i] >= len(self.cur[i][1]):
                     self.cur[i], self.pos[i] = self._draw(source), 0
-                obs, act = self.cur[i]
+                ep = self.cur[i]
                 s0 = int(self.pos[i])
-                m = min(c - t, len(act) - s0)
-                segs.append((t, i, obs, act, np.arange(s0, s0 + m)))
+                m = min(c - t, len(ep[1]) - s0)
+                segs.append((t, i, ep, s0, m))
                 self.pos[i] += m
                 t += m
-        od, ad = segs[0][2].shape[1], segs[0][3].shape[1]
-        z = lambda *d: np.zeros((c, self.B) + d, np.float32)
-        out = {"obs": z(od), "act": z(ad), "prev_act": z(ad), "next_obs": z(od), "prev_obs": z(od), "first": z()}
-        wins = {n: None for n in horizons}
-        for t, i, obs, act, steps in segs:
-            sl = slice(t, t + len(steps))
-            out["obs"][sl, i] = obs[steps]
-            out["act"][sl, i] = act[steps]
-            out["next_obs"][sl, i] = obs[steps + 1]
-            later = steps > 0
-            out["prev_act"][sl, i][later] = act[steps[later] - 1]
-            out["prev_obs"][sl, i][later] = obs[steps[later] - 1]
-            out["first"][sl, i] = ~later
-            for n in horizons:
-                w = window_targets(obs, act, steps, n)
-                if wins[n] is None:
-                    wins[n] = {k: np.zeros((c, self.B) + v.shape[1:], np.float32) for k, v in w.items()}
-                for k, v in w.items():
-                    wins[n][k][sl, i] = v
+        P = max([1, *horizons])
+        L = c + 2 * P  # slab row q holds episode step s0 - P + q
+        od, ad = segs[0][2][0].shape[1], segs[0][2][1].shape[1]
+        O = np.zeros((len(segs), L, od), np.float32)
+        A = np.zeros((len(segs), L, ad), np.float32)
+        for j, (_, _, (obs, act), s0, _) in enumerate(segs):
+            lo = max(s0 - P, 0)
+            O[j, lo - s0 + P:min(s0 + c + P, len(obs)) - s0 + P] = obs[lo:s0 + c + P]  # o_0 .. o_T
+            A[j, lo - s0 + P:min(s0 + c + P, len(act)) - s0 + P] = act[lo:s0 + c + P]  # a_0 .. a_{T-1}
+        m = np.array([sg[4] for sg in segs])
+        J = np.repeat(np.arange(len(segs)), m)  # one entry per (segment, step)
+        U = np.arange(len(J)) - np.repeat(np.cumsum(m) - m, m)  # step within the segment
+        tt = np.repeat([sg[0] for sg in segs], m) + U  # row and column in the batch
+        ii = np.repeat([sg[1] for sg in segs], m)
+        s = np.repeat([sg[3] for sg in segs], m) + U  # step within the episode
+        T = np.repeat([len(sg[2][1]) for sg in segs], m)  # episode length
+        q = P + U
+
+        def put(x):
+            y = np.zeros((c, self.B) + x.shape[1:], x.dtype)
+            y[tt, ii] = x
+            return y
+
+        out = {"obs": put(O[J, q]), "act": put(A[J, q]), "prev_act": put(A[J, q - 1]), "next_obs": put(O[J, q + 1]),
+               "prev_obs": put(O[J, q - 1]), "first": put((s == 0).astype(np.float32))}
         for n in horizons:
-            out[f"win{n}"] = wins[n]
+            k = np.arange(n)
+            fwd_mask, inv_mask = s + n <= T, s - n >= 0
+            out[f"win{n}"] = {
+                "fut_acts": put(A[J[:, None], q[:, None] + k]),  # a_s .. a_{s+n-1}, zeros past the end
+                "past_acts": put(A[J[:, None], q[:, None] - n + k]),  # a_{s-n} .. a_{s-1}, zeros before 0
+                "fwd_obs": put(O[J, q + n] * fwd_mask[:, None]), "inv_obs": put(O[J, q - n] * inv_mask[:, None]),
+                "fwd_mask": put(fwd_mask.astype(np.float32)), "inv_mask": put(inv_mask.astype(np.float32))}
         return out
 
     def state(self):
