@@ -32,7 +32,7 @@ def a2c_loss(log_prob, values, advantages, returns, value_coef: float, entropy=N
     value = (returns.detach() - values).pow(2).mean()
     ent = entropy.mean() if entropy is not None else torch.zeros(())
     total = policy + value_coef * value - entropy_coef * ent
-    return total, {"policy_loss": policy.item(), "value_loss": value.item(), "entropy": float(ent)}
+    return total, {"policy_loss": policy.item(), "value_loss": value.item(), "entropy": ent.item()}
 
 
 # ------------------------------------------------------------------ GAIL
