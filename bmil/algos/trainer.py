@@ -88,7 +88,9 @@ class BeliefCarry:
         return {"h": self.h, "hist": list(self.hist), "K": self.hist.maxlen}
 
     def load(self, s):
-        self.h, self.hist = s["h"], deque(s["hist"], maxlen=s["K"])
+        dev = self.h.device
+        self.h = s["h"].to(dev)
+        self.hist = deque([tuple(x.to(dev) for x in entry) for entry in s["hist"]], maxlen=s["K"])
 
 
 class Trainer:
@@ -492,7 +494,9 @@ class Trainer:
 
     def load_checkpoint(self, path: Path) -> None:
         try:
-            s = torch.load(path, map_location=self.device, weights_only=False)
+            # onto the CPU: random-number states must stay CPU tensors; parameters, optimizer
+            # states and carried beliefs are moved to the run's device as they are loaded
+            s = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as e:  # a checkpoint is written atomically, so this is a foreign or damaged file
             raise ValueError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from e
         saved, now = s["config"], self.cfg.to_dict()
