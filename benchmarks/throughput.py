@@ -157,6 +157,7 @@ def main() -> None:
     p.add_argument("--memory-task", default="Humanoid-P")
     p.add_argument("--env-backend", default="gymnasium", choices=["gymnasium", "envpool"])
     p.add_argument("--threads", type=int, default=1, help="torch threads of the trainer (run.threads)")
+    p.add_argument("--device", default="cpu", help="run.device of the trainer, e.g. cuda")
     p.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--demos", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -173,8 +174,10 @@ def main() -> None:
     demos = demos_for(a.task, tmp)
     res = {"task": a.task, "num_envs": a.num_envs, "seconds": a.seconds, "commit": git_commit(),
            "demos": "shipped" if demos is None else "random-action stand-in", "cpus": os.cpu_count()}
-    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}", f"run.threads={a.threads}"]
-    res["env_backend"], res["threads"] = a.env_backend, a.threads
+    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}", f"run.threads={a.threads}", f"run.device={a.device}"]
+    res["env_backend"], res["threads"], res["device"] = a.env_backend, a.threads, a.device
+    if a.device != "cpu":
+        res["device_name"] = torch.cuda.get_device_name() if a.device.startswith("cuda") else a.device
     res["limit_steps_per_s"] = limit(a.task, a.num_envs, a.seconds, a.env_backend)
     res["bmil_steps_per_s"] = trainer_rate("bmil", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
     res["gail_steps_per_s"] = trainer_rate("gail", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
@@ -193,7 +196,7 @@ def main() -> None:
     if a.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{a.task}, {a.num_envs} environments ({a.env_backend}), {a.threads} torch thread(s), {a.seconds:.0f} s each, "
+        print(f"{a.task}, {a.num_envs} environments ({a.env_backend}), {a.threads} torch thread(s) on {a.device}, {a.seconds:.0f} s each, "
               f"commit {res['commit'][:12]}")
         print(f"  limit (random actions)  {res['limit_steps_per_s']:9.0f} steps/s")
         print(f"  BMIL (full loop)        {res['bmil_steps_per_s']:9.0f} steps/s  ({res['bmil_vs_limit']:.2f} of the limit)")

@@ -199,3 +199,22 @@ def test_joint_unroll_equals_one_unroll_per_group(K):
         for j, a in zip(joint, alone):
             torch.testing.assert_close(j.h, a.h)
             assert len(j.hist) == len(a.hist)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_run_matches_cpu_and_resumes(tmp_path):
+    """--device cuda: the same first updates as on the CPU (same seed; noise from a CPU generator),
+    and a checkpoint written on the GPU resumes there."""
+    rows = {}
+    for dev in ("cpu", "cuda"):
+        tr = Trainer(small_config(**{"run.device": dev}), tmp_path / dev)
+        rows[dev] = [tr._iteration() for _ in range(3)]
+    for a, b in zip(rows["cpu"], rows["cuda"]):
+        for k in ("disc_loss", "policy_loss", "value_loss"):
+            assert abs(a[k] - b[k]) <= 1e-3 * (abs(a[k]) + 1e-3), k
+    tr.save_checkpoint()
+    again = Trainer(small_config(**{"run.device": "cuda"}), tmp_path / "cuda")
+    again.load_checkpoint(tmp_path / "cuda" / "checkpoint.pt")
+    assert again.expert_carry.h.device.type == "cuda"
+    torch.testing.assert_close(again.expert_carry.h, tr.expert_carry.h)
+    assert np.isfinite(again._iteration()["disc_loss"])
