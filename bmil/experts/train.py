@@ -224,7 +224,8 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
     policy_cls = type(model.policy)
     best = policy_cls.load(out / "best_policy.pt", device="cpu") if (out / "best_policy.pt").exists() else model.policy
     final = evaluate_policy(best, spec.env_id, 20)
-    final.update(task=spec.name, algo=cfg.algo, train_steps=int(model.num_timesteps), seed=cfg.seed,
+    best_at = max(state["evals"], key=lambda e: e["return_mean"])["steps"] if state["evals"] else None
+    final.update(task=spec.name, algo=cfg.algo, train_steps=int(model.num_timesteps), best_policy_steps=best_at, seed=cfg.seed,
                  commit=state.get("commit", "unknown"), eval_commit=git_commit(), config=asdict(cfg))
     write_json(out / "expert.json", final)
     print(f"[{spec.name}] best policy: {final['return_mean']:.1f} +- {final['return_std']:.1f} over 20 episodes")
