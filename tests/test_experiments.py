@@ -111,3 +111,18 @@ def test_video_decodes(swept, tmp_path):
     frames = iio.imread(tmp_path / "v.mp4")
     assert frames.shape[0] == res["frames"] > 0 and frames.shape[1:3] == (96, 96)
     assert frames.std() > 0  # not a blank render
+
+
+def test_equal_budget_uses_the_nearest_evaluation(tmp_path):
+    from bmil.experiments.report import _equal_budget
+
+    long_dir = tmp_path / "long"
+    long_dir.mkdir()
+    (long_dir / "metrics.csv").write_text("agent_steps,eval_return_stochastic\n500,1.0\n990,2.0\n1100,3.0\n1500,\n2000,9.0\n")
+    runs = [{"dir": long_dir, "task": "T", "algo": "a", "summary": {"agent_steps": 2000, "final_return_mean": 9.5}},
+            {"dir": tmp_path, "task": "T", "algo": "b", "summary": {"agent_steps": 1000, "final_return_mean": 4.0}}]
+    finals = {("T", "a"): [runs[0]["summary"]], ("T", "b"): [runs[1]["summary"]]}
+    lines = _equal_budget(runs, finals, ["T"], ["a", "b"])
+    assert lines[-1] == "| T | 1000 | 2.0 | 4.0 |"  # a: the evaluation at 990, b: its own final one
+    finals[("T", "b")][0]["agent_steps"] = 2000
+    assert _equal_budget(runs, finals, ["T"], ["a", "b"]) == []  # one budget: nothing to add

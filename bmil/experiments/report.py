@@ -52,6 +52,43 @@ def _finals(runs):
     return by
 
 
+def _eval_near(run: dict, budget: float):
+    """A run's return at about ``budget`` agent steps: its final evaluation if it ran that long (or
+    less), else the periodic evaluation (stochastic policy) nearest to the budget."""
+    if run["summary"]["agent_steps"] <= budget:
+        return run["summary"]["final_return_mean"]
+    path = Path(run["dir"]) / "metrics.csv"
+    if not path.exists():
+        return None
+    c = _read(path)
+    pts = [(abs(s - budget), v) for s, v in zip(c.get("agent_steps", []), c.get("eval_return_stochastic", []))
+           if np.isfinite(v)]
+    return min(pts)[1] if pts else None
+
+
+def _equal_budget(runs, finals, tasks, algos) -> list[str]:
+    """Each task's runs compared at the smallest budget among them (the paper's runs share one budget)."""
+    lines = []
+    for task in tasks:
+        budgets = [x["agent_steps"] for (t, _), ss in finals.items() if t == task for x in ss]
+        if len(set(budgets)) < 2:
+            continue
+        budget = min(budgets)
+        cells = []
+        for algo in algos:
+            vals = [_eval_near(r, budget) for r in runs
+                    if r["task"] == task and r["algo"] == algo and r["summary"] is not None]
+            vals = [v for v in vals if v is not None]
+            cells.append(f"{np.mean(vals):.1f}" if vals else "-")
+        lines.append(f"| {task} | {budget} | " + " | ".join(cells) + " |")
+    if not lines:
+        return []
+    return (["", "Where a task's runs have different budgets, all at the task's smallest budget: a run's final "
+             "evaluation if that was its budget, else its periodic evaluation (stochastic policy, 10 episodes) "
+             "nearest to it:", "",
+             "| task | agent steps | " + " | ".join(algos) + " |", "|---|---|" + "---|" * len(algos)] + lines)
+
+
 def _curves(runs, tasks, algos, out: Path) -> Path:
     import matplotlib
 
@@ -155,6 +192,7 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
             else:
                 cells.append(f"-{paper}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines += _equal_budget(runs, finals, tasks, algos)
     lines += ["", "The paper's own metric, the stochastic policy's return averaged over the last finished training "
               "episodes (`train_return_last10`), and the deterministic policy's evaluation. On tasks whose episodes "
               "can end early, the last *finished* training episodes over-represent failures (a failed episode "
