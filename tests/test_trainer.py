@@ -218,3 +218,24 @@ def test_cuda_run_matches_cpu_and_resumes(tmp_path):
     assert again.expert_carry.h.device.type == "cuda"
     torch.testing.assert_close(again.expert_carry.h, tr.expert_carry.h)
     assert np.isfinite(again._iteration()["disc_loss"])
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_networks_read_executed_actions(tmp_path, clip):
+    """log pi uses the raw Gaussian sample; belief, discriminator and replay read the action the
+    environment executed (clipped to the box), unless model.clip_actions is off."""
+    cfg = small_config(**{"model.log_std_init": 1.5, "model.clip_actions": str(clip).lower()})
+    tr = Trainer(cfg, tmp_path)
+    roll = tr._rollout()
+    low, high = tr.act_low, tr.act_high
+    outside = (roll["act"] < low) | (roll["act"] > high)
+    assert outside.any()  # std e^1.5 on a [-3, 3] box
+    if clip:
+        np.testing.assert_array_equal(roll["act_model"], np.clip(roll["act"], low, high))
+        assert (np.abs(roll["prev_act"]) <= high).all() and (np.abs(tr.prev_act) <= high).all()
+    else:
+        np.testing.assert_array_equal(roll["act_model"], roll["act"])
+    while len(tr.replay) == 0:
+        tr._rollout()
+    inside = all((np.abs(a) <= high).all() for _, a in tr.replay.episodes)
+    assert inside == clip

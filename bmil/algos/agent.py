@@ -11,8 +11,10 @@ from bmil.algos.streams import ObsStack
 class PolicyRunner:
     """Runs a BMILModel step by step over B parallel episodes (belief, stack and normalisation)."""
 
-    def __init__(self, model, obs_rms, obs_clip: float, num: int, act_dim: int, seed: int = 0):
+    def __init__(self, model, obs_rms, obs_clip: float, num: int, act_dim: int, seed: int = 0,
+                 act_low=None, act_high=None):
         self.model, self.rms, self.clip = model, obs_rms, obs_clip
+        self.bounds = (act_low, act_high) if model.cfg.clip_actions and act_low is not None else None
         self.num, self.act_dim = num, act_dim
         self.gen = torch.Generator().manual_seed(seed)
         self.dev = next(model.parameters()).device
@@ -36,7 +38,10 @@ class PolicyRunner:
         on_in = (torch.as_tensor(self.stack.push(on_np, self.first.cpu().numpy()), device=self.dev)
                  if self.stack is not None else on)
         a = m.actor.sample(m.features(self.h, on_in, False), deterministic=deterministic, generator=self.gen)
-        self.prev, self.first = a, torch.zeros(self.num, device=self.dev)
+        # the belief reads the previous action as in training (clipped to the action space by default)
+        self.prev = a if self.bounds is None else torch.clamp(a, torch.as_tensor(self.bounds[0], device=self.dev),
+                                                              torch.as_tensor(self.bounds[1], device=self.dev))
+        self.first = torch.zeros(self.num, device=self.dev)
         probe_in = self.h if m.belief is not None else on_in
         return a.cpu().numpy(), probe_in.cpu().numpy().copy()
 
@@ -54,7 +59,8 @@ def run_episodes(model, env_name: str, obs_rms, obs_clip: float, episodes: int, 
         infos.append(inf)
     obs = np.stack(obs).astype(np.float32)
     low, high = envs[0].action_space.low, envs[0].action_space.high
-    runner = PolicyRunner(model, obs_rms, obs_clip, episodes, envs[0].action_space.shape[0], seed)
+    runner = PolicyRunner(model, obs_rms, obs_clip, episodes, envs[0].action_space.shape[0], seed,
+                          act_low=low, act_high=high)
     rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
     active = np.ones(episodes, bool)
     while active.any():

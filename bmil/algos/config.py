@@ -29,6 +29,11 @@ class ModelConfig:
     disc_recurrent: bool = False  # D has its own GRU (GAIL-RR)
     obs_stack: int = 1  # feed-forward input of o_t and the (obs_stack - 1) previous observations
     log_std_init: float = 0.0  # the original used -1 for Ant
+    # The networks (belief input a_{t-1}, D's a_t, the replay's actions) read the agent's action
+    # clipped to the action space, i.e. what the environment executed; log pi uses the raw Gaussian
+    # sample. Squashed (SAC/TQC) experts never leave the box, so raw samples outside it would tell
+    # D "agent" for free. False: raw samples everywhere, as the 2018 code (unsquashed experts).
+    clip_actions: bool = True
     mean_init_gain: float = 0.01
     # Belief regularizers
     reg_terms: list = field(default_factory=lambda: ["forward", "inverse", "action"])
@@ -131,6 +136,8 @@ class TrainConfig:
         for k, c in subs.items():
             if k in d:
                 v = dict(d[k])
+                if k == "model":
+                    v.setdefault("clip_actions", False)  # runs saved before the option read raw samples
                 for f in dataclasses.fields(c):
                     if f.name in v and isinstance(v[f.name], list) and isinstance(f.default, tuple):
                         v[f.name] = tuple(v[f.name])

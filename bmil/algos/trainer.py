@@ -194,7 +194,7 @@ class Trainer:
     def _rollout(self) -> dict:
         r, model = self.cfg.rollout, self.model
         c, B = r.rollout_len, r.num_envs
-        keys = ("obs", "obs_in", "act", "prev_act", "first", "next_obs", "prev_obs", "nonterminal")
+        keys = ("obs", "obs_in", "act", "act_model", "prev_act", "first", "next_obs", "prev_obs", "nonterminal")
         buf = {k: [] for k in keys}
         truncated_any = []
         h = self.h_live
@@ -207,7 +207,9 @@ class Trainer:
             on_in = self.agent_obs_stack.push(on, self.first) if self.agent_obs_stack is not None else on
             feats = model.features(h, self._t(on_in), False)
             act = model.actor.sample(feats, generator=self.gen).cpu().numpy()
-            nxt, rew, term, trunc, info = self.envs.step(np.clip(act, self.act_low, self.act_high))
+            executed = np.clip(act, self.act_low, self.act_high)
+            seen = executed if model.cfg.clip_actions else act  # what belief, D and replay read
+            nxt, rew, term, trunc, info = self.envs.step(executed)
             nxt = nxt.astype(np.float32)
             done = term | trunc
             real_next = nxt.copy()
@@ -216,7 +218,8 @@ class Trainer:
                     real_next[i] = info["final_obs"][i]
             buf["obs"].append(on)
             buf["obs_in"].append(on_in)
-            buf["act"].append(act.astype(np.float32))
+            buf["act"].append(act.astype(np.float32))  # for log pi: the raw sample
+            buf["act_model"].append(seen.astype(np.float32))
             buf["prev_act"].append(self.prev_act.copy())
             buf["first"].append(self.first.copy())
             buf["next_obs"].append(real_next)
@@ -226,7 +229,7 @@ class Trainer:
             self.ep_ret += rew
             for i in range(B):
                 self.ep_obs[i].append(real_next[i])
-                self.ep_act[i].append(act[i])
+                self.ep_act[i].append(seen[i])
             if done.any():
                 for i in np.flatnonzero(done):
                     self.episode_returns.append(float(self.ep_ret[i]))
@@ -238,7 +241,7 @@ class Trainer:
                     self.ep_act[i] = []
             self.prev_obs = self.obs
             self.obs = nxt
-            self.prev_act = act.astype(np.float32)
+            self.prev_act = seen.astype(np.float32)
             self.first = done.astype(np.float32)
             self.obs_rms.update(nxt)
         self.agent_steps += c * B
@@ -267,7 +270,7 @@ class Trainer:
                         fo_in = torch.cat([fo, self._t(prev)], -1)
                     if model.belief is not None:
                         bt = self._belief_at(buf, t, i)
-                        bf = model.belief.step(fo, self._t(buf["act"][t][i][None]), bt, torch.zeros(1, device=self.device))
+                        bf = model.belief.step(fo, self._t(buf["act_model"][t][i][None]), bt, torch.zeros(1, device=self.device))
                     else:
                         bf = torch.zeros(1, 0, device=self.device)
                     boot[t, i] = float(model.critic(model.features(bf, fo_in, False)).squeeze())
@@ -355,7 +358,8 @@ class Trainer:
         # Agent (first B columns) and expert streams go through every network as one batch; the
         # losses take their own parts, so this is the same computation with half the calls.
         B = r.num_envs
-        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs", "obs_in", "act", "prev_act", "first")}
+        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs", "obs_in", "prev_act", "first")}
+        both["act"] = torch.cat([ag["act_model"], ex["act"]], 1)  # the networks read executed actions
         seqs = [[ag[k], ex[k]] for k in ("obs", "prev_act", "first")]
         # beliefs with gradient over the window
         if model.belief is not None:
