@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 
-
 class EpisodeReplay:
     """The most recent complete agent episodes (raw observations incl. the final one, actions)."""
 

@@ -72,11 +72,9 @@ class BeliefCarry:
             return torch.cat(out, 1)
 
         def cat(field):  # (k * T, sum B, ...): the stored windows in time order, the groups side by side
-            per = [torch.cat([c.hist[j][field] for c in carries], 1) if len(carries) > 1 else carries[0].hist[j][field]
-                   for j in range(k)]
-            return torch.cat(per) if k > 1 else per[0]
+            return torch.cat([torch.cat([c.hist[j][field] for c in carries], 1) for j in range(k)])
 
-        h0 = torch.cat([c.hist[0][0] for c in carries]) if len(carries) > 1 else carries[0].hist[0][0]
+        h0 = torch.cat([c.hist[0][0] for c in carries])
         b = belief.unroll(cat(1), cat(2), h0, cat(3))[-T:]
         i = 0
         for c in carries:
@@ -241,7 +239,7 @@ class Trainer:
                     self.ep_act[i] = []
             self.prev_obs = self.obs
             self.obs = nxt
-            self.prev_act = seen.astype(np.float32)
+            self.prev_act = buf["act_model"][-1]
             self.first = done.astype(np.float32)
             self.obs_rms.update(nxt)
         self.agent_steps += c * B
@@ -358,7 +356,7 @@ class Trainer:
         # Agent (first B columns) and expert streams go through every network as one batch; the
         # losses take their own parts, so this is the same computation with half the calls.
         B = r.num_envs
-        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs", "obs_in", "prev_act", "first")}
+        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs_in", "prev_act", "first")}
         both["act"] = torch.cat([ag["act_model"], ex["act"]], 1)  # the networks read executed actions
         seqs = [[ag[k], ex[k]] for k in ("obs", "prev_act", "first")]
         # beliefs with gradient over the window
