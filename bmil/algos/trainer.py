@@ -502,6 +502,7 @@ class Trainer:
         except Exception as e:  # a checkpoint is written atomically, so this is a foreign or damaged file
             raise ValueError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from e
         saved, now = s["config"], self.cfg.to_dict()
+        saved["model"].setdefault("clip_actions", False)  # checkpoints from before the option read raw samples
         diff = [f"{sec}.{k}: {saved[sec][k]!r} in the checkpoint, {now[sec][k]!r} now"
                 for sec in ("model", "loss", "optim", "rollout") for k in now[sec] if saved[sec].get(k) != now[sec][k]]
         diff += [f"{k}: {saved[k]!r} in the checkpoint, {now[k]!r} now" for k in ("algo", "task", "seed", "demos_path")
