@@ -101,7 +101,8 @@ def cmd_expert_ship(args) -> None:
 def cmd_demos_record(args) -> None:
     from bmil.data.record import record_demos
 
-    record_demos(args.task, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship)
+    record_demos(args.task, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
+                 stochastic=args.stochastic)
 
 
 def cmd_demos_info(args) -> None:
@@ -175,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", default=None)
     s.add_argument("--ship", action="store_true", help="write into the package assets instead of the cache")
+    s.add_argument("--stochastic", action="store_true",
+                   help="sample the expert's actions instead of taking its mean action")
     s.set_defaults(func=cmd_demos_record)
     s = des.add_parser("info", help="summary of a task's dataset")
     s.add_argument("task")

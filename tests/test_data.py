@@ -125,6 +125,18 @@ def test_recording_is_deterministic(tmp_path):
     assert a.metadata["seed"] == 5 and list(a.episode_seeds) == [5, 6, 7]
 
 
+def test_stochastic_recording_samples_the_expert_and_is_seeded(tmp_path):
+    from bmil.data.record import record_demos
+
+    det = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "d.npz"))
+    a = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "a.npz", stochastic=True))
+    b = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "b.npz", stochastic=True))
+    np.testing.assert_array_equal(a.actions, b.actions)  # same seed, same samples
+    n = min(len(det.actions), len(a.actions))
+    assert not np.allclose(a.actions[:n], det.actions[:n])  # sampled, not the mean action
+    assert a.metadata["deterministic_policy"] is False and det.metadata["deterministic_policy"] is True
+
+
 def test_cli_demos_info_json():
     out = subprocess.run([sys.executable, "-m", "bmil.cli", "demos", "info", f"{TASK}-P", "--json"],
                          capture_output=True, text=True, check=True).stdout

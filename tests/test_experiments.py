@@ -28,6 +28,12 @@ def test_parse_seeds():
         plan(["bmill"], [TASK], [0], 100, "x")
 
 
+def test_sweep_passes_a_dataset_to_every_run():
+    cmds = [s.command() for s in plan(["bmil", "gail"], [TASK], [0], 100, "x", demos="d.npz")]
+    assert all(c[c.index("--demos") + 1] == "d.npz" for c in cmds)
+    assert "--demos" not in plan(["bmil"], [TASK], [0], 100, "x")[0].command()
+
+
 def test_local_sweep_runs_every_run(swept):
     out, specs, results = swept
     assert sorted(r["status"] for r in results) == ["done"] * 4

@@ -45,24 +45,32 @@ def rollout_episodes(policy, env_id: str, episodes: int, seed: int, deterministi
 
 
 def record_demos(task: str, episodes: int = 50, seed: int = 0, out: str | Path | None = None,
-                 ship: bool = False) -> Path:
-    """Record ``episodes`` deterministic expert episodes, episode i reset with seed + i."""
+                 ship: bool = False, stochastic: bool = False) -> Path:
+    """Record ``episodes`` expert episodes, episode i reset with seed + i.
+
+    By default the expert acts deterministically (its mean action). ``stochastic`` samples from
+    the expert's policy instead (torch seeded with ``seed``), which gives demonstrations whose
+    action sequences carry the expert's own noise.
+    """
+    import torch
+
     from bmil.experts.train import load_expert
 
     spec, _ = parse_task(task)
     policy, info = load_expert(spec.name)
     t0 = time.time()
-    arrays = rollout_episodes(policy, spec.env_id, episodes, seed)
+    torch.manual_seed(seed)
+    arrays = rollout_episodes(policy, spec.env_id, episodes, seed, deterministic=not stochastic)
     meta = {
         "task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION,
         "expert_return": info.get("return_mean"), "expert_algo": info.get("algo"),
-        "seed": seed, "episodes": episodes, "deterministic_policy": True, "commit": git_commit(),
+        "seed": seed, "episodes": episodes, "deterministic_policy": not stochastic, "commit": git_commit(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     d = Demonstrations(metadata=meta, **arrays)
     validate(d, "recorded data")
     path = Path(out) if out is not None else (shipped_path(spec.name) if ship else demos_path(spec.name))
     d.save(path)
-    print(f"recorded {episodes} episodes of {spec.name} (return {d.episode_returns.mean():.1f} +- "
+    print(f"recorded {episodes} {'stochastic' if stochastic else 'deterministic'} episodes of {spec.name} (return {d.episode_returns.mean():.1f} +- "
           f"{d.episode_returns.std():.1f}) in {time.time() - t0:.0f} s -> {path}")
     return path

@@ -29,12 +29,15 @@ class RunSpec:
     out: str
     sets: list = field(default_factory=list)
     eval_episodes: int | None = None
+    demos: str | None = None  # dataset file; None = the task's shipped or cached one
 
     def command(self) -> list[str]:
         cmd = [sys.executable, "-m", "bmil.cli", "train", "--algo", self.algo, "--task", self.task, "--seed",
                str(self.seed), "--timesteps", str(self.timesteps), "--out", self.out, "--resume", "--no-progress"]
         if self.eval_episodes is not None:
             cmd += ["--eval-episodes", str(self.eval_episodes)]
+        if self.demos is not None:
+            cmd += ["--demos", self.demos]
         for s in self.sets:
             cmd += ["--set", s]
         return cmd
@@ -62,15 +65,16 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def plan(algos: list[str], tasks: list[str], seeds: list[int], timesteps: int, out: str | Path,
-         sets: list[str] | None = None, eval_episodes: int | None = None) -> list[RunSpec]:
+         sets: list[str] | None = None, eval_episodes: int | None = None,
+         demos: str | None = None) -> list[RunSpec]:
     for a in algos:
         if a not in PRESETS:
             raise ValueError(f"unknown algorithm {a!r}; known: {', '.join(PRESETS)}")
     for t in tasks:
         parse_task(t)
     out = Path(out)
-    return [RunSpec(a, t, s, timesteps, str(out / a / t / f"seed{s}"), list(sets or []), eval_episodes)
-            for t in tasks for a in algos for s in seeds]
+    return [RunSpec(a, t, s, timesteps, str(out / a / t / f"seed{s}"), list(sets or []), eval_episodes,
+                    demos) for t in tasks for a in algos for s in seeds]
 
 
 def run_one(spec_dict: dict) -> dict:
