@@ -132,3 +132,14 @@ def test_equal_budget_uses_the_nearest_evaluation(tmp_path):
     assert lines[-1] == "| T | 1000 | 2.0 | 4.0 |"  # a: the evaluation at 990, b: its own final one
     finals[("T", "b")][0]["agent_steps"] = 2000
     assert _equal_budget(runs, finals, ["T"], ["a", "b"]) == []  # one budget: nothing to add
+
+
+def test_runs_on_another_dataset_are_not_pooled(tmp_path):
+    from bmil.experiments.report import collect
+
+    for name, demos in (("own", None), ("other", "data/Hopper-stochastic.npz")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(
+            {"config": {"algo": "bmil", "task": "Hopper-P", "seed": 0, "demos_path": demos}}))
+    runs, _ = collect([tmp_path])
+    assert sorted(r["algo"] for r in runs) == ["bmil", "bmil [Hopper-stochastic]"]

@@ -25,7 +25,9 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
                 continue
             seen.add(d)
             c = read_json(cfgp)["config"]
-            run = {"dir": d, "algo": c["algo"], "task": c["task"], "seed": c["seed"], "summary": None, "probe": None}
+            # runs on another dataset than the task's own are a different experiment: never pool them
+            algo = c["algo"] if not c.get("demos_path") else f"{c['algo']} [{Path(c['demos_path']).stem}]"
+            run = {"dir": d, "algo": algo, "task": c["task"], "seed": c["seed"], "summary": None, "probe": None}
             if (d / "summary.json").exists():
                 run["summary"] = read_json(d / "summary.json")
             if (d / "probe.json").exists():
