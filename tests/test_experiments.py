@@ -78,6 +78,10 @@ def test_report_from_small_runs(swept, tmp_path):
     assert "| InvertedPendulum-P | " in text and "[2 seeds, 400 steps]" in text
     assert "gail-rf / InvertedPendulum-P / seed 3" in text
     assert "IQM" in text and "Belief probes" in text
+    d_rows = [l for l in text.splitlines() if l.startswith(f"| {TASK} | gail | ") and l.count("|") == 8]
+    assert len(d_rows) == 1  # the discriminator table
+    acc_agent, acc_expert = (float(v) for v in d_rows[0].split(" | ")[3:5])
+    assert 0.0 <= acc_agent <= 1.0 and 0.0 <= acc_expert <= 1.0
     for png in ("learning_curves.png", "aggregate.png"):
         assert (tmp_path / "report" / png).stat().st_size > 5000
 

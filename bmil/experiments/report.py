@@ -91,6 +91,35 @@ def _equal_budget(runs, finals, tasks, algos) -> list[str]:
              "| task | agent steps | " + " | ".join(algos) + " |", "|---|---|" + "---|" * len(algos)] + lines)
 
 
+def _discriminator(runs, tasks, algos) -> list[str]:
+    """How well each run's discriminator separates agent from expert at the end of training: a
+    discriminator that is always right gives the policy a flat, uninformative reward."""
+    cols = ("disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std")
+    lines = []
+    for task in tasks:
+        for algo in algos:
+            per_run = []
+            for r in runs:
+                path = Path(r["dir"]) / "metrics.csv"
+                if r["task"] != task or r["algo"] != algo or r["summary"] is None or not path.exists():
+                    continue
+                c = _read(path)
+                if not all(k in c for k in cols):
+                    continue
+                n = len(c[cols[0]])
+                tail = slice(n - max(1, n // 10), n)  # the last 10% of logged updates
+                per_run.append([np.nanmean(c[k][tail]) for k in cols])
+            if per_run:
+                m = np.mean(per_run, axis=0)
+                lines.append(f"| {task} | {algo} | {len(per_run)} | " + " | ".join(f"{v:.3f}" for v in m) + " |")
+    if not lines:
+        return []
+    return (["", "The discriminator over the last 10% of each run's logged updates (mean over seeds): accuracy on "
+             "agent and on expert samples, the policy's mean reward -log(1 - D), and the policy's action std:", "",
+             "| task | algo | seeds | D accuracy, agent | D accuracy, expert | reward | policy std |",
+             "|---|---|---|---|---|---|---|"] + lines)
+
+
 def _curves(runs, tasks, algos, out: Path) -> Path:
     import matplotlib
 
@@ -217,6 +246,7 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
             s = finals.get((task, algo), [])
             cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.3f}" if s else "-")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines += _discriminator(runs, tasks, algos)
     curves = _curves(runs, tasks, algos, out)
     lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
               "", f"![learning curves]({curves.name})", ""]
