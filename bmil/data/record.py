@@ -71,6 +71,7 @@ def record_demos(task: str, episodes: int = 50, seed: int = 0, out: str | Path |
     validate(d, "recorded data")
     path = Path(out) if out is not None else (shipped_path(spec.name) if ship else demos_path(spec.name))
     d.save(path)
-    print(f"recorded {episodes} {'stochastic' if stochastic else 'deterministic'} episodes of {spec.name} (return {d.episode_returns.mean():.1f} +- "
+    kind = "stochastic" if stochastic else "deterministic"
+    print(f"recorded {episodes} {kind} episodes of {spec.name} (return {d.episode_returns.mean():.1f} +- "
           f"{d.episode_returns.std():.1f}) in {time.time() - t0:.0f} s -> {path}")
     return path
