@@ -141,9 +141,26 @@ def test_equal_budget_uses_the_nearest_evaluation(tmp_path):
 def test_runs_on_another_dataset_are_not_pooled(tmp_path):
     from bmil.experiments.report import collect
 
-    for name, demos in (("own", None), ("other", "data/Hopper-stochastic.npz")):
+    from bmil.data.dataset import demos_path
+
+    for name, demos in (("own", None), ("other", "data/Hopper-stochastic.npz"), ("own-named", str(demos_path("Hopper")))):
         (tmp_path / name).mkdir()
         (tmp_path / name / "config.json").write_text(json.dumps(
             {"config": {"algo": "bmil", "task": "Hopper-P", "seed": 0, "demos_path": demos}}))
     runs, _ = collect([tmp_path])
-    assert sorted(r["algo"] for r in runs) == ["bmil", "bmil [Hopper-stochastic]"]
+    # the task's own file passed explicitly is still the task's own dataset
+    assert sorted(r["algo"] for r in runs) == ["bmil", "bmil", "bmil [Hopper-stochastic]"]
+
+
+def test_runs_of_different_budgets_are_not_pooled(tmp_path):
+    from bmil.experiments.report import collect
+
+    for name, algo, budget in (("a", "bmil", 7_500_000), ("b", "bmil", 2_000_000), ("c", "bmil", 2_000_000),
+                               ("d", "gail", 1_000_000)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(
+            {"config": {"algo": algo, "task": "Hopper-P", "seed": 0, "demos_path": None,
+                        "run": {"timesteps": budget}}}))
+    runs, _ = collect([tmp_path])
+    # the longest runs keep the name; the shorter bmil runs are one column of their own
+    assert sorted(r["algo"] for r in runs) == ["bmil", "bmil @2M", "bmil @2M", "gail"]

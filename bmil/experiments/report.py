@@ -26,8 +26,9 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             seen.add(d)
             c = read_json(cfgp)["config"]
             # runs on another dataset than the task's own are a different experiment: never pool them
-            algo = c["algo"] if not c.get("demos_path") else f"{c['algo']} [{Path(c['demos_path']).stem}]"
-            run = {"dir": d, "algo": algo, "task": c["task"], "seed": c["seed"], "summary": None, "probe": None}
+            algo = c["algo"] if _own_dataset(c) else f"{c['algo']} [{Path(c['demos_path']).stem}]"
+            run = {"dir": d, "algo": algo, "task": c["task"], "seed": c["seed"], "summary": None, "probe": None,
+                   "budget": c.get("run", {}).get("timesteps")}
             if (d / "summary.json").exists():
                 run["summary"] = read_json(d / "summary.json")
             if (d / "probe.json").exists():
@@ -37,6 +38,7 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             for spec in read_json(man)["runs"]:
                 if not (Path(spec["out"]) / "summary.json").exists():
                     missing.append(f"{spec['algo']} / {spec['task']} / seed {spec['seed']} ({spec['out']})")
+    _split_budgets(runs)
     missing = sorted(set(missing))
     for r in runs:
         if r["summary"] is None:
@@ -44,6 +46,34 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             if not any(str(r["dir"]) in m for m in missing):
                 missing.append(tag)
     return runs, missing
+
+
+def _steps(n: int) -> str:
+    return f"{n / 1e6:g}M" if n >= 100_000 else f"{n / 1e3:g}k" if n >= 1000 else str(n)
+
+
+def _split_budgets(runs: list[dict]) -> None:
+    """Never pool runs of one algorithm on one task trained for different budgets: the longest
+    keep the algorithm's name, shorter ones become their own column (``bmil @2M``)."""
+    longest = defaultdict(int)
+    for r in runs:
+        if r["budget"] is not None:
+            longest[(r["task"], r["algo"])] = max(longest[(r["task"], r["algo"])], r["budget"])
+    for r in runs:
+        if r["budget"] is not None and r["budget"] < longest[(r["task"], r["algo"])]:
+            r["algo"] = f"{r['algo']} @{_steps(r['budget'])}"
+
+
+def _own_dataset(config: dict) -> bool:
+    """Whether a run trained on its task's default dataset (none given, or that very file)."""
+    if not config.get("demos_path"):
+        return True
+    from bmil.data.dataset import demos_path
+
+    try:
+        return Path(config["demos_path"]).resolve() == demos_path(config["task"]).resolve()
+    except ValueError:  # a task this version does not know
+        return False
 
 
 def _finals(runs):

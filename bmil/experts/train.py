@@ -1,8 +1,10 @@
 """Train an expert on the *full* observation of a v5 task, resumably.
 
-The algorithm is an off-policy actor-critic from Stable-Baselines3 / sb3-contrib (TQC on
-the locomotion tasks, SAC on the pendulums), because on this 2-core CPU sample efficiency
-matters more than wall-clock speed per step (PPO stalled at "stand still" on Hopper).
+The algorithm is an off-policy actor-critic from Stable-Baselines3 / sb3-contrib: SAC by
+default, TQC for Walker2d. Off-policy because on this 2-core CPU sample efficiency matters
+more than wall-clock speed per step (PPO stalled at "stand still" on Hopper); SAC rather than
+TQC elsewhere because its updates are about 2.5x cheaper here (~110 vs ~45 steps/s), and an
+Ant TQC run had only learned to crawl (evaluations 50-480) after 190k steps.
 
 Checkpoints hold the model (with optimizers), the replay buffer and the counters. Each
 is written into a fresh folder which is then published by atomically rewriting the
@@ -28,7 +30,7 @@ from bmil.utils.io import ASSETS, atomic_write, git_commit, read_json, write_jso
 @dataclass
 class ExpertConfig:
     task: str
-    algo: str = "tqc"
+    algo: str = "sac"
     timesteps: int = 1_000_000
     seed: int = 0
     learning_starts: int = 10_000
@@ -48,8 +50,10 @@ class ExpertConfig:
         return self.stop_return if self.stop_return is not None else target * (1 + self.stop_margin)
 
 
-# Per-task choices. The pendulums learn in a few thousand steps with SAC.
+# Per-task choices: the settings each shipped expert was trained with. The pendulums learn
+# in a few thousand steps.
 DEFAULTS = {
+    "Walker2d": dict(algo="tqc"),
     "InvertedPendulum": dict(algo="sac", timesteps=30_000, learning_starts=1_000, eval_every=2_000,
                              stop_return=1000.0),
     "InvertedDoublePendulum": dict(algo="sac", timesteps=100_000, learning_starts=1_000,
