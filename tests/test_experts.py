@@ -3,8 +3,9 @@ import subprocess
 import sys
 
 import pytest
+from stable_baselines3.sac.policies import SACPolicy
 
-from bmil.experts.train import _Checkpointer, default_config, train_expert
+from bmil.experts.train import _Checkpointer, default_config, evaluate_policy, train_expert
 from bmil.utils.io import read_json
 
 
@@ -25,6 +26,13 @@ def test_expert_train_checkpoints_and_resumes(tmp_path):
     latest = _Checkpointer(tmp_path).latest()
     assert latest.name == "ckpt-000000500" and not (tmp_path / "ckpt-000000300").exists()
     assert [e["steps"] for e in read_json(latest / "state.json")["evals"]] == [100, 200, 300, 400, 500]
+    # evaluating on more episodes from now on re-scores the stored best policy with that many
+    best = SACPolicy.load(tmp_path / "best_policy.pt", device="cpu")
+    expect = evaluate_policy(best, "InvertedPendulum-v5", 3, seed=20_500)["return_mean"]
+    cfg.timesteps, cfg.eval_episodes = 600, 3
+    train_expert(cfg, tmp_path, resume=True, progress=False)
+    state = read_json(_Checkpointer(tmp_path).latest() / "state.json")
+    assert state["best_eval"] == pytest.approx(max(expect, state["evals"][-1]["return_mean"]))
 
 
 def test_experts_train_on_the_full_observation():

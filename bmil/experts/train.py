@@ -39,7 +39,9 @@ class ExpertConfig:
     learning_rate: float = 3e-4
     net_arch: list = field(default_factory=lambda: [256, 256])
     eval_every: int = 10_000
-    eval_episodes: int = 5
+    # 20 episodes, as the table: a 5-episode mean picked as "best" was often a lucky draw (Ant:
+    # 2543 on 5 episodes, 1952 on 20), and evaluation costs ~3% of the training time here
+    eval_episodes: int = 20
     checkpoint_minutes: float = 10.0
     # stop once a 20-episode evaluation reaches target * (1 + margin), or stop_return if set
     # (the pendulums' targets sit next to their maximum return, so they stop at a fixed value)
@@ -169,6 +171,12 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
         state = read_json(latest / "state.json")
         state["config"] = asdict(cfg)
         print(f"resumed {spec.name} from {latest.name} at {model.num_timesteps} steps")
+        if saved.get("eval_episodes") != cfg.eval_episodes and (out / "best_policy.pt").exists():
+            # the best score must be comparable with the evaluations to come: re-score it
+            best = type(model.policy).load(out / "best_policy.pt", device="cpu")
+            state["best_eval"] = evaluate_policy(best, spec.env_id, cfg.eval_episodes,
+                                                 seed=20_000 + model.num_timesteps)["return_mean"]
+            print(f"best policy re-scored on {cfg.eval_episodes} episodes: {state['best_eval']:.0f}")
     else:
         if (out / "LATEST").exists() and not resume:
             raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
