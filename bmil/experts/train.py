@@ -3,8 +3,9 @@
 The algorithm is an off-policy actor-critic from Stable-Baselines3 / sb3-contrib: SAC by
 default, TQC for Walker2d. Off-policy because on this 2-core CPU sample efficiency matters
 more than wall-clock speed per step (PPO stalled at "stand still" on Hopper); SAC rather than
-TQC elsewhere because its updates are about 2.5x cheaper here (~110 vs ~45 steps/s), and an
-Ant TQC run had only learned to crawl (evaluations 50-480) after 190k steps.
+TQC elsewhere because its updates are cheaper (with one other job beside each, SAC ran at
+~60 steps/s on Ant and TQC at 32-41 on Walker2d) and an Ant TQC run had not learned to walk
+after 190k steps (evaluations 50-480).
 
 Checkpoints hold the model (with optimizers), the replay buffer and the counters. Each
 is written into a fresh folder which is then published by atomically rewriting the
