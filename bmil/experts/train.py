@@ -41,7 +41,7 @@ class ExpertConfig:
     net_arch: list = field(default_factory=lambda: [256, 256])
     eval_every: int = 10_000
     # 20 episodes, as the table: a 5-episode mean picked as "best" was often a lucky draw (Ant:
-    # 2543 on 5 episodes, 1952 on 20), and evaluation costs ~3% of the training time here
+    # 2543 on 5 episodes, 1952 on 20); evaluation is inference only, cheap next to 10k updates
     eval_episodes: int = 20
     checkpoint_minutes: float = 10.0
     # stop once a 20-episode evaluation reaches target * (1 + margin), or stop_return if set
