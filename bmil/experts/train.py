@@ -53,14 +53,13 @@ class ExpertConfig:
         return self.stop_return if self.stop_return is not None else target * (1 + self.stop_margin)
 
 
-# Per-task choices: the settings each shipped expert was trained with. The pendulums learn
-# in a few thousand steps.
+# Per-task settings that differ from the defaults. The pendulums learn in a few thousand steps.
 DEFAULTS = {
     "Walker2d": dict(algo="tqc"),
-    "InvertedPendulum": dict(algo="sac", timesteps=30_000, learning_starts=1_000, eval_every=2_000,
+    "InvertedPendulum": dict(timesteps=30_000, learning_starts=1_000, eval_every=2_000,
                              stop_return=1000.0),
-    "InvertedDoublePendulum": dict(algo="sac", timesteps=100_000, learning_starts=1_000,
-                                   eval_every=5_000, stop_return=9340.0),
+    "InvertedDoublePendulum": dict(timesteps=100_000, learning_starts=1_000, eval_every=5_000,
+                                   stop_return=9340.0),
 }
 
 
