@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 
 
@@ -86,8 +87,12 @@ def cmd_expert_table(args) -> None:
             continue
         e = read_json(p)
         ok = "yes" if e["return_mean"] >= spec.expert_target else "no"
+        commit = str(e.get("commit", ""))
+        # A hash (maybe "-dirty") is cut to 10 characters; a note (trained before the first commit) is not a hash.
+        m = re.fullmatch(r"([0-9a-f]{7,40})(-dirty)?", commit)
+        commit = m.group(1)[:10] + (m.group(2) or "") if m else "none (see expert.json)"
         lines.append(f"| {name} | {e['algo']} | {e['train_steps']} | {e['return_mean']:.1f} +- {e['return_std']:.1f} "
-                     f"| {spec.expert_target:.0f} | {ok} | {str(e.get('commit', ''))[:10]} |")
+                     f"| {spec.expert_target:.0f} | {ok} | {commit} |")
     print("\n".join(lines))
 
 

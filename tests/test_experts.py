@@ -45,3 +45,18 @@ def test_shipped_expert_eval_matches_table():
                           "--json"], capture_output=True, text=True, check=True).stdout
     res = json.loads(out[out.index("{"):])
     assert res["return_mean"] >= 950 and abs(res["return_mean"] - res["committed_return_mean"]) < 50
+
+
+def test_committed_expert_table_is_current():
+    """docs/experts.md carries exactly what `bmil expert table` prints from the shipped expert.json files."""
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "table"], capture_output=True, text=True,
+                         check=True).stdout.strip().splitlines()
+    assert out[0].startswith("| task |") and len(out) == 2 + 7  # header, rule, one row per task
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "experts.md").read_text()
+    assert "\n".join(out) in docs, "docs/experts.md is stale: paste the output of `bmil expert table`"
+    for row in out[2:]:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        if cells[3] != "not trained yet":
+            assert (float(cells[3].split(" +- ")[0]) >= float(cells[4])) == (cells[5] == "yes")
