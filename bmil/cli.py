@@ -83,7 +83,7 @@ def cmd_expert_table(args) -> None:
     for name, spec in TASKS.items():
         p = expert_dir(name) / "expert.json"
         if not p.exists():
-            lines.append(f"| {name} | - | - | not trained yet | {spec.expert_target:.0f} | no | - |")
+            lines.append(f"| {name} | - | - | no expert shipped yet | {spec.expert_target:.0f} | no | - |")
             continue
         e = read_json(p)
         ok = "yes" if e["return_mean"] >= spec.expert_target else "no"

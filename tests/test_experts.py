@@ -58,5 +58,5 @@ def test_committed_expert_table_is_current():
     assert "\n".join(out) in docs, "docs/experts.md is stale: paste the output of `bmil expert table`"
     for row in out[2:]:
         cells = [c.strip() for c in row.strip("|").split("|")]
-        if cells[3] != "not trained yet":
+        if cells[3] != "no expert shipped yet":
             assert (float(cells[3].split(" +- ")[0]) >= float(cells[4])) == (cells[5] == "yes")
