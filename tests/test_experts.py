@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from stable_baselines3.sac.policies import SACPolicy
@@ -49,8 +50,6 @@ def test_shipped_expert_eval_matches_table():
 
 def test_committed_expert_table_is_current():
     """docs/experts.md carries exactly what `bmil expert table` prints from the shipped expert.json files."""
-    from pathlib import Path
-
     out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "table"], capture_output=True, text=True,
                          check=True).stdout.strip().splitlines()
     assert out[0].startswith("| task |") and len(out) == 2 + 7  # header, rule, one row per task
