@@ -3,10 +3,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from stable_baselines3.sac.policies import SACPolicy
 
-from bmil.experts.train import _Checkpointer, default_config, evaluate_policy, train_expert
+from bmil.experts.train import _Checkpointer, default_config, evaluate_policy, load_expert, stop_checks, train_expert
 from bmil.utils.io import read_json
 
 
@@ -34,6 +35,35 @@ def test_expert_train_checkpoints_and_resumes(tmp_path):
     train_expert(cfg, tmp_path, resume=True, progress=False)
     state = read_json(_Checkpointer(tmp_path).latest() / "state.json")
     assert state["best_eval"] == pytest.approx(max(expect, state["evals"][-1]["return_mean"]))
+
+
+class _StillPolicy:
+    """Pushes nothing: the pole falls within a few dozen steps."""
+
+    def predict(self, obs, deterministic=True):
+        return np.zeros(1, dtype=np.float32), None
+
+
+def test_stop_checks_need_the_table_and_the_demonstration_seeds():
+    cfg = default_config("InvertedPendulum", demo_episodes=5)
+    expert, _ = load_expert("InvertedPendulum")
+    ok, report = stop_checks(expert, cfg, 1000.0)
+    assert ok and "table seeds 1000" in report and "demonstration seeds 1000" in report
+    ok, report = stop_checks(_StillPolicy(), cfg, 1000.0)
+    assert not ok and "demonstration" not in report  # failing the table, the second check is skipped
+
+
+def test_stop_checks_reject_a_policy_good_only_on_the_table_seeds(monkeypatch):
+    """The expert on the table's seeds (10000+), standing still on the demonstrations' (0+)."""
+    import bmil.experts.train as T
+
+    cfg = default_config("InvertedPendulum", demo_episodes=3)
+    expert, _ = load_expert("InvertedPendulum")
+    real = T.evaluate_policy
+    monkeypatch.setattr(T, "evaluate_policy", lambda policy, env_id, episodes, seed=10_000, **kw: real(
+        expert if seed >= 10_000 else _StillPolicy(), env_id, episodes, seed, **kw))
+    ok, report = stop_checks(expert, cfg, 1000.0)
+    assert not ok and "table seeds 1000" in report and "demonstration seeds" in report
 
 
 def test_experts_train_on_the_full_observation():

@@ -48,6 +48,10 @@ class ExpertConfig:
     # (the pendulums' targets sit next to their maximum return, so they stop at a fixed value)
     stop_margin: float = 0.03
     stop_return: float | None = None
+    # ...and once the episodes `bmil demos record` rolls out (seeds 0..demo_episodes-1) average
+    # at least the target: a Walker2d policy at 4632 on the table's 20 seeds fell in 3 of those
+    # 50 (demonstrations 4436). 0 skips this check.
+    demo_episodes: int = 50
 
     def stop_at(self, target: float) -> float:
         return self.stop_return if self.stop_return is not None else target * (1 + self.stop_margin)
@@ -70,6 +74,22 @@ def default_config(task: str, **overrides) -> ExpertConfig:
     kw = dict(DEFAULTS.get(spec.name, {}))
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return ExpertConfig(task=spec.name, **kw)
+
+
+def stop_checks(policy, cfg: ExpertConfig, target: float) -> tuple[bool, str]:
+    """Whether a policy is good enough to end training: the table's 20 episodes (seeds 10000+)
+    reach ``cfg.stop_at(target)`` and the demonstration episodes (seeds 0+) reach ``target``."""
+    spec, _ = parse_task(cfg.task)
+    table = evaluate_policy(policy, spec.env_id, 20)["return_mean"]
+    report = f"table seeds {table:.0f} (need {cfg.stop_at(target):.0f})"
+    if table < cfg.stop_at(target):
+        return False, report
+    if cfg.demo_episodes > 0:
+        demos = evaluate_policy(policy, spec.env_id, cfg.demo_episodes, seed=0)["return_mean"]
+        report += f", demonstration seeds {demos:.0f} (need {target:.0f})"
+        if demos < target:
+            return False, report
+    return True, report
 
 
 def _algo_class(name: str):
@@ -207,13 +227,15 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
                 sps = (n - self.s0) / max(time.time() - self.t0, 1e-9)
                 state["evals"].append({"steps": n, "return_mean": ev["return_mean"], "time": time.time()})
                 stop = False
-                if ev["return_mean"] > state["best_eval"]:
-                    state["best_eval"] = ev["return_mean"]
+                if ev["return_mean"] >= stop_at:
+                    # any policy that scores this high is checked, not only a new best: a run
+                    # can pass its best score on the evaluation seeds yet not be robust
+                    stop, report = stop_checks(self.model.policy, cfg, spec.expert_target)
+                    print(f"  stop check at {n}: {report}: {'passed' if stop else 'not yet'}")
+                if ev["return_mean"] > state["best_eval"] or stop:
+                    state["best_eval"] = ev["return_mean"]  # the score of the policy saved below
+                    state["best_steps"] = n
                     self.model.policy.save(out / "best_policy.pt")
-                    if ev["return_mean"] >= stop_at:
-                        full = evaluate_policy(self.model.policy, spec.env_id, 20)
-                        stop = full["return_mean"] >= stop_at
-                        print(f"  20-episode check: {full['return_mean']:.0f}")
                 bar.set_postfix(eval=f"{ev['return_mean']:.0f}", best=f"{state['best_eval']:.0f}", sps=f"{sps:.0f}")
                 if progress:
                     bar.write(f"[{spec.name}] steps {n} eval {ev['return_mean']:.0f} best {state['best_eval']:.0f} "
@@ -236,7 +258,9 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
     policy_cls = type(model.policy)
     best = policy_cls.load(out / "best_policy.pt", device="cpu") if (out / "best_policy.pt").exists() else model.policy
     final = evaluate_policy(best, spec.env_id, 20)
-    best_at = max(state["evals"], key=lambda e: e["return_mean"])["steps"] if state["evals"] else None
+    best_at = state.get("best_steps")
+    if best_at is None and state["evals"]:  # runs from before best_steps was recorded
+        best_at = max(state["evals"], key=lambda e: e["return_mean"])["steps"]
     final.update(task=spec.name, algo=cfg.algo, train_steps=int(model.num_timesteps), best_policy_steps=best_at, seed=cfg.seed,
                  commit=state.get("commit", "unknown"), eval_commit=git_commit(), config=asdict(cfg))
     write_json(out / "expert.json", final)
