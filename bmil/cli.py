@@ -59,17 +59,20 @@ def cmd_expert_train(args) -> None:
 
 def cmd_expert_eval(args) -> None:
     from bmil.envs import parse_task
-    from bmil.experts.train import evaluate_policy, load_expert
+    from bmil.experts.train import default_config, evaluate_policy, load_expert, load_policy
 
     spec, _ = parse_task(args.task)
-    policy, info = load_expert(spec.name)
+    if args.policy:  # a run's policy, e.g. to check a candidate before shipping it
+        policy, info = load_policy(args.policy, args.algo or default_config(spec.name).algo), {}
+    else:
+        policy, info = load_expert(spec.name)
     res = evaluate_policy(policy, spec.env_id, args.episodes, seed=args.seed)
-    res.update(task=spec.name, committed_return_mean=info.get("return_mean"))
+    res.update(task=spec.name, policy=str(args.policy or "shipped"), committed_return_mean=info.get("return_mean"))
     if args.json:
         _print_json(res)
     else:
-        print(f"{spec.name}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} episodes "
-              f"(committed table: {info.get('return_mean'):.1f})")
+        committed = f" (committed table: {info['return_mean']:.1f})" if info else ""
+        print(f"{spec.name}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} episodes{committed}")
 
 
 def cmd_expert_table(args) -> None:
@@ -160,10 +163,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override an ExpertConfig field, e.g. --set eval_episodes=20 --set stop_return=99999")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_expert_train)
-    s = exs.add_parser("eval", help="evaluate the shipped expert on the true return")
+    s = exs.add_parser("eval", help="evaluate the shipped expert (or a run's policy) on the true return")
     s.add_argument("task")
     s.add_argument("--episodes", type=int, default=20)
-    s.add_argument("--seed", type=int, default=10_000)
+    s.add_argument("--seed", type=int, default=10_000,
+                   help="episode i resets with seed + i: 10000 is the table's, 0 the demonstrations'")
+    s.add_argument("--policy", help="a policy file instead of the shipped expert, e.g. runs/experts/TASK/best_policy.pt")
+    s.add_argument("--algo", choices=["sac", "tqc"], help="the --policy's algorithm (default: the task's expert default)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_expert_eval)
     s = exs.add_parser("table", help="Markdown table of the shipped experts (docs/experts.md)")

@@ -78,6 +78,22 @@ def test_shipped_expert_eval_matches_table():
     assert res["return_mean"] >= 950 and abs(res["return_mean"] - res["committed_return_mean"]) < 50
 
 
+def test_expert_eval_of_a_run_policy(tmp_path):
+    """`--policy` scores a run's policy file; the shipped expert's file scores the same as the expert."""
+    from bmil.experts.train import expert_dir
+
+    def ev(*extra):
+        out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "eval", "InvertedPendulum", "--episodes", "2",
+                              "--json", *extra], capture_output=True, text=True)
+        return out.returncode, out.stdout, out.stderr
+
+    rc, out, _ = ev("--policy", str(expert_dir("InvertedPendulum") / "policy.pt"))
+    res = json.loads(out[out.index("{"):])
+    assert rc == 0 and res["return_mean"] == 1000.0 and res["committed_return_mean"] is None
+    rc, _, err = ev("--policy", str(tmp_path / "nope.pt"))
+    assert rc != 0 and "no policy file at" in err
+
+
 def test_committed_expert_table_is_current():
     """docs/experts.md carries exactly what `bmil expert table` prints from the shipped expert.json files."""
     out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "table"], capture_output=True, text=True,

@@ -288,8 +288,18 @@ def load_expert(task: str):
                                 f"train one with `bmil expert train {parse_task(task)[0].name}` and ship it "
                                 f"with `bmil expert ship`")
     info = read_json(d / "expert.json")
-    if info["algo"] == "tqc":
+    return load_policy(path, info["algo"]), info
+
+
+def load_policy(path: str | Path, algo: str):
+    """An SB3 policy saved by a run (``best_policy.pt``) or shipped (``policy.pt``)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no policy file at {path}")
+    if algo == "tqc":
         from sb3_contrib.tqc.policies import TQCPolicy as P
-    else:
+    elif algo == "sac":
         from stable_baselines3.sac.policies import SACPolicy as P
-    return P.load(path, device="cpu"), info
+    else:
+        raise ValueError(f"unknown expert algorithm {algo!r}; known: sac, tqc")
+    return P.load(path, device="cpu")
