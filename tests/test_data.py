@@ -148,3 +148,25 @@ def test_cli_demos_info_json():
 def test_cli_unknown_task_is_a_clear_error():
     r = subprocess.run([sys.executable, "-m", "bmil.cli", "demos", "info", "Hoper-P"], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown task 'Hoper-P'" in r.stderr and "Hopper-P" in r.stderr
+
+
+def test_missing_dataset_is_regenerated_from_the_shipped_expert(tmp_path, monkeypatch, capsys):
+    """Without a shipped dataset (Humanoid's is too large to ship) the first load records the
+    50 seeded episodes into the cache: the same arrays as `bmil demos record`, and a cache left
+    by another expert is replaced, not trusted."""
+    from bmil.data.dataset import cache_dir
+    from bmil.envs import parse_task
+    from bmil.experts.train import expert_fingerprint
+
+    shipped = load_file(shipped_path(TASK))
+    monkeypatch.setattr("bmil.data.dataset.shipped_path", lambda task: tmp_path / "none" / f"{parse_task(task)[0].name}.npz")
+    cached = cache_dir() / "demos" / f"{TASK}.npz"
+    shipped.metadata = dict(shipped.metadata, expert_sha256="0123456789abcdef")
+    shipped.save(cached)
+    d = load_demos(TASK)
+    assert "came from another expert (0123456789abcdef" in capsys.readouterr().out
+    assert d.num_episodes == 50 and d.metadata["expert_sha256"] == expert_fingerprint(TASK)
+    np.testing.assert_array_equal(d.observations, shipped.observations)
+    np.testing.assert_array_equal(d.actions, shipped.actions)
+    load_demos(TASK)  # now current: read, not recorded again
+    assert "regenerating" not in capsys.readouterr().out

@@ -41,7 +41,7 @@ class _StillPolicy:
     """Pushes nothing: the pole falls within a few dozen steps."""
 
     def predict(self, obs, deterministic=True):
-        return np.zeros(1, dtype=np.float32), None
+        return np.zeros((len(obs), 1) if np.ndim(obs) > 1 else 1, dtype=np.float32), None
 
 
 def test_stop_checks_need_the_table_and_the_demonstration_seeds():
@@ -54,14 +54,13 @@ def test_stop_checks_need_the_table_and_the_demonstration_seeds():
 
 
 def test_stop_checks_reject_a_policy_good_only_on_the_table_seeds(monkeypatch):
-    """The expert on the table's seeds (10000+), standing still on the demonstrations' (0+)."""
-    import bmil.experts.train as T
+    """The expert on the table's seeds, standing still in the recorder's rollout of the demonstrations."""
+    import bmil.data.record as R
 
     cfg = default_config("InvertedPendulum", demo_episodes=3)
     expert, _ = load_expert("InvertedPendulum")
-    real = T.evaluate_policy
-    monkeypatch.setattr(T, "evaluate_policy", lambda policy, env_id, episodes, seed=10_000, **kw: real(
-        expert if seed >= 10_000 else _StillPolicy(), env_id, episodes, seed, **kw))
+    real = R.rollout_episodes
+    monkeypatch.setattr(R, "rollout_episodes", lambda policy, *a, **kw: real(_StillPolicy(), *a, **kw))
     ok, report = stop_checks(expert, cfg, 1000.0)
     assert not ok and "table seeds 1000" in report and "demonstration seeds" in report
 

@@ -222,13 +222,22 @@ def load_demos(task: str, path: str | Path | None = None, regenerate: bool = Tru
             raise FileNotFoundError(f"no dataset at {p}; record one with `bmil demos record {spec.name} --episodes 50 --out {p}`")
     else:
         p = demos_path(task)
-        if not p.exists():
-            from bmil.experts.train import expert_dir
+        from bmil.experts.train import expert_fingerprint
 
-            if regenerate and (expert_dir(spec.name) / "policy.pt").exists():
+        expert = expert_fingerprint(spec.name)
+        why = None
+        if not p.exists():
+            why = f"no cached demonstrations for {spec.name}"
+        elif p != shipped_path(task) and regenerate and expert is not None:
+            # a cache made by an earlier expert (an older bmil) must not pass for this one's
+            made_by = load_file(p).metadata.get("expert_sha256")
+            if made_by != expert:
+                why = f"cached demonstrations for {spec.name} came from another expert ({made_by}, shipped: {expert})"
+        if why is not None:
+            if regenerate and expert is not None:
                 from bmil.data.record import record_demos
 
-                print(f"no cached demonstrations for {spec.name}: regenerating them from the shipped expert into {p}")
+                print(f"{why}: regenerating them from the shipped expert into {p}")
                 record_demos(spec.name, episodes=50, seed=0, out=p)
             else:
                 raise FileNotFoundError(

@@ -54,7 +54,7 @@ def record_demos(task: str, episodes: int = 50, seed: int = 0, out: str | Path |
     """
     import torch
 
-    from bmil.experts.train import load_expert
+    from bmil.experts.train import expert_fingerprint, load_expert
 
     spec, _ = parse_task(task)
     policy, info = load_expert(spec.name)
@@ -64,6 +64,7 @@ def record_demos(task: str, episodes: int = 50, seed: int = 0, out: str | Path |
     meta = {
         "task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION,
         "expert_return": info.get("return_mean"), "expert_algo": info.get("algo"),
+        "expert_sha256": expert_fingerprint(spec.name),
         "seed": seed, "episodes": episodes, "deterministic_policy": not stochastic, "commit": git_commit(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }

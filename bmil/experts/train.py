@@ -14,6 +14,7 @@ is written into a fresh folder which is then published by atomically rewriting t
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import time
@@ -85,7 +86,11 @@ def stop_checks(policy, cfg: ExpertConfig, target: float) -> tuple[bool, str]:
     if table < cfg.stop_at(target):
         return False, report
     if cfg.demo_episodes > 0:
-        demos = evaluate_policy(policy, spec.env_id, cfg.demo_episodes, seed=0)["return_mean"]
+        from bmil.data.record import rollout_episodes
+
+        # the recorder's own batched rollout: a per-episode one differs in the last float bits,
+        # which a falling Humanoid turns into other episodes (5101.9 against 5103.0 recorded)
+        demos = float(rollout_episodes(policy, spec.env_id, cfg.demo_episodes, seed=0)["episode_returns"].mean())
         report += f", demonstration seeds {demos:.0f} (need {target:.0f})"
         if demos < target:
             return False, report
@@ -277,6 +282,12 @@ def ship_expert(task: str, run_dir: str | Path) -> Path:
     shutil.copyfile(run_dir / "best_policy.pt", dest / "policy.pt")
     write_json(dest / "expert.json", info)
     return dest
+
+
+def expert_fingerprint(task: str) -> str | None:
+    """A short hash of the shipped expert's weights: tells which expert a cached dataset came from."""
+    path = expert_dir(task) / "policy.pt"
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.exists() else None
 
 
 def load_expert(task: str):
