@@ -216,6 +216,7 @@ def load_demos(task: str, path: str | Path | None = None, regenerate: bool = Tru
     deterministically from it (50 seeded episodes) and cached.
     """
     spec, _ = parse_task(task)
+    d = None  # set below when a cache check has read the file already
     if path is not None:
         p = Path(path)
         if not p.exists():
@@ -230,9 +231,10 @@ def load_demos(task: str, path: str | Path | None = None, regenerate: bool = Tru
             why = f"no cached demonstrations for {spec.name}"
         elif p != shipped_path(task) and regenerate and expert is not None:
             # a cache made by an earlier expert (an older bmil) must not pass for this one's
-            made_by = load_file(p).metadata.get("expert_sha256")
+            d = load_file(p)
+            made_by = d.metadata.get("expert_sha256")
             if made_by != expert:
-                why = f"cached demonstrations for {spec.name} came from another expert ({made_by}, shipped: {expert})"
+                why, d = f"cached demonstrations for {spec.name} came from another expert ({made_by}, shipped: {expert})", None
         if why is not None:
             if regenerate and expert is not None:
                 from bmil.data.record import record_demos
@@ -244,7 +246,8 @@ def load_demos(task: str, path: str | Path | None = None, regenerate: bool = Tru
                     f"no demonstrations for {spec.name} at {p}; record them with "
                     f"`bmil demos record {spec.name} --episodes 50` (needs a trained expert: "
                     f"`bmil expert train {spec.name}`)")
-    d = load_file(p)
+    if d is None:
+        d = load_file(p)
     if d.metadata.get("task") != spec.name:
         raise DatasetError(f"{p}: dataset is for task {d.metadata.get('task')!r}, not {spec.name!r}")
     check_obs_dim(d, task)
