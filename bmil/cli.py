@@ -167,7 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("task")
     s.add_argument("--episodes", type=int, default=20)
     s.add_argument("--seed", type=int, default=10_000,
-                   help="episode i resets with seed + i: 10000 is the table's, 0 the demonstrations'")
+                   help="episode i resets with seed + i (10000: the table's seeds; 0: the demonstrations', "
+                        "which `bmil demos record` rolls out batched, so a chaotic task may differ slightly)")
     s.add_argument("--policy", help="a policy file instead of the shipped expert, e.g. runs/experts/TASK/best_policy.pt")
     s.add_argument("--algo", choices=["sac", "tqc"], help="the --policy's algorithm (default: the task's expert default)")
     s.add_argument("--json", action="store_true")

@@ -307,10 +307,5 @@ def load_policy(path: str | Path, algo: str):
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no policy file at {path}")
-    if algo == "tqc":
-        from sb3_contrib.tqc.policies import TQCPolicy as P
-    elif algo == "sac":
-        from stable_baselines3.sac.policies import SACPolicy as P
-    else:
-        raise ValueError(f"unknown expert algorithm {algo!r}; known: sac, tqc")
-    return P.load(path, device="cpu")
+    # the policy class the algorithm trains ("MlpPolicy"), from the one algorithm lookup
+    return _algo_class(algo).policy_aliases["MlpPolicy"].load(path, device="cpu")
