@@ -14,14 +14,15 @@ import tempfile
 import numpy as np
 
 
-def run(task: str, updates: int, algo: str) -> dict:
+def run(task: str, updates: int, algo: str, sets: list[str] = ()) -> dict:
     import torch
 
-    from bmil.algos.presets import make_config
+    from bmil.algos.presets import make_config, override
     from bmil.algos.trainer import Trainer
 
     torch.set_num_threads(1)
     cfg = make_config(algo, task, 0, progress=False, eval_every=0)
+    override(cfg, list(sets))
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d)
         # replay streams go live after 32 episodes; fill it from the run itself first
@@ -63,7 +64,9 @@ if __name__ == "__main__":
     p.add_argument("--algo", default="bmil")
     p.add_argument("--updates", type=int, default=30)
     p.add_argument("--compare", nargs=2, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="config overrides, e.g. the pre-2026-12-13 behaviour (docs/method.md lists them)")
     a = p.parse_args()
     if a.compare:
         sys.exit(compare(*(json.load(open(f)) for f in a.compare)))
-    print(json.dumps(run(a.task, a.updates, a.algo)))
+    print(json.dumps(run(a.task, a.updates, a.algo, a.set)))

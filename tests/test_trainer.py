@@ -71,7 +71,7 @@ def test_detached_belief_gets_no_imitation_gradient(tmp_path):
     before = params(tr.model, "belief")
     stats = tr._iteration()
     assert changed(before, tr.model, "belief")
-    assert {k for k in stats if k.startswith("reg_")} == {"reg_agent_forward_1", "reg_expert_forward_1"}
+    assert {k for k in stats if k.startswith("reg_")} == {"reg_onpolicy_forward_1"}
 
 
 def test_offpolicy_regularizers_run_on_replay(tmp_path):

@@ -73,7 +73,25 @@ class LossConfig:
     # no environment steps but evaluation; run.timesteps then counts expert transitions used)
     objective: str = "gail"
     onpolicy_reg: bool = True  # 1-step terms on the on-policy and expert streams
-    bootstrap_truncation: bool = True  # bootstrap V at time-limit ends (the 2018 code treated them as terminal)
+    # Time-limit ends: False treats them as terminal (no bootstrap), as the 2018 code did;
+    # True bootstraps V(b, o) at the final observation.
+    bootstrap_truncation: bool = False
+    # "joint": one clip_grad_norm_ at max_grad_norm over model *and* discriminator gradients after
+    # both backward passes, then both optimizers step (the 2018 code; D's step is scaled by the
+    # model's gradient norm). "model": the model's gradient clipped alone, D unclipped.
+    grad_clip: str = "joint"
+    # Which D the belief's L^IM reads: "pre_update", the same D as the reward and D's own loss,
+    # both optimizers stepping together (the 2018 code); "post_update", D after its step.
+    imitation_disc: str = "pre_update"
+    # On-policy 1-step regularizers: "all_rows", one mean over the 24 + 8 agent and expert rows
+    # (the 2018 code); "per_stream", a mean over agent rows plus a mean over expert rows (~2x weight).
+    onpolicy_reg_mean: str = "all_rows"
+    # Masked regularizer entries (windows past an episode's end): "all" zeroes them but counts them
+    # in the mean (the 2018 code); "valid" averages over valid entries only.
+    reg_mask_mean: str = "all"
+    # The inverse 1-step target at an episode start: "first_obs" predicts o_0 itself, with a_{-1} = 0
+    # (the 2018 code); "mask" leaves the entry out.
+    inverse_first: str = "first_obs"
 
 
 @dataclass
@@ -94,7 +112,15 @@ class RolloutConfig:
     replay_episodes: int = 1000
     replay_streams: int = 32  # replay starts once this many complete episodes exist
     offpolicy_updates: int = 1  # per on-policy update
-    tbptt_updates: int = 1  # re-run the GRU over this many stored updates (the 2018 code: 10)
+    # Truncated BPTT over K = tbptt_updates updates. "sawtooth": the belief is detached only when the
+    # update counter is a multiple of K, so gradients run back 1 to K windows (the 2018 code, K = 10:
+    # 5 to 50 steps); "sliding": always the last K windows. Either way the GRU is re-run with the
+    # current weights over the stored inputs from a detached start state; K = 1 detaches every update.
+    tbptt: str = "sawtooth"
+    tbptt_updates: int = 10
+    # Expert stream i draws its demonstrations only from its own share demos[i::num_expert_streams]
+    # (the 2018 code); False: every stream draws from all of them.
+    expert_partition: bool = True
     obs_clip: float = 10.0
     # "gymnasium" (SyncVectorEnv) or "envpool" (EnvPool's C++ pool, faster; for the tasks whose
     # EnvPool dynamics match Gymnasium's, see bmil.envs.vector.ENVPOOL_TASKS). Evaluation always
@@ -106,7 +132,11 @@ class RolloutConfig:
 class RunConfig:
     timesteps: int = 7_500_000  # agent environment steps (the paper's 10M counted expert streams too)
     eval_every: int = 250_000
-    eval_episodes: int = 10
+    eval_episodes: int = 10  # periodic evaluations (seeds 10000 + i)
+    # The final score: this many episodes on seeds final_eval_seed + i, which training never uses
+    # (training environments reset with seeds below 10^9).
+    final_eval_episodes: int = 50
+    final_eval_seed: int = 1_000_000_000
     checkpoint_minutes: float = 5.0
     log_every: int = 10  # updates between CSV/TensorBoard rows
     device: str = "cpu"
@@ -131,18 +161,43 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        d = dict(d)
+        d = migrate(d)
         subs = {"model": ModelConfig, "loss": LossConfig, "optim": OptimConfig, "rollout": RolloutConfig, "run": RunConfig}
         for k, c in subs.items():
             if k in d:
                 v = dict(d[k])
-                if k == "model":
-                    v.setdefault("clip_actions", False)  # runs saved before the option read raw samples
                 for f in dataclasses.fields(c):
                     if f.name in v and isinstance(v[f.name], list) and isinstance(f.default, tuple):
                         v[f.name] = tuple(v[f.name])
                 d[k] = c(**v)
         return cls(**d)
+
+
+# What a field meant before it existed: a config saved without it ran with this behaviour.
+LEGACY = {
+    ("model", "clip_actions"): False,  # raw Gaussian samples everywhere
+    ("loss", "bootstrap_truncation"): True,
+    ("loss", "grad_clip"): "model",
+    ("loss", "imitation_disc"): "post_update",
+    ("loss", "onpolicy_reg_mean"): "per_stream",
+    ("loss", "reg_mask_mean"): "valid",
+    ("loss", "inverse_first"): "mask",
+    ("rollout", "tbptt"): "sliding",
+    ("rollout", "tbptt_updates"): 1,
+    ("rollout", "expert_partition"): False,
+}
+
+
+def migrate(d: dict) -> dict:
+    """Upgrade a saved config dict (config.json, a checkpoint or model.pt) to the current fields.
+
+    The one place that knows old files: a field missing from a saved config gets the value that
+    reproduces how that run trained (``LEGACY``), not today's default."""
+    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    for (sec, name), value in LEGACY.items():
+        if sec in d:
+            d[sec].setdefault(name, value)
+    return d
 
 
 def paper_timesteps(agent_steps: int, cfg: TrainConfig) -> int:

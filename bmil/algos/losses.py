@@ -88,20 +88,27 @@ def window_targets(obs: np.ndarray, act: np.ndarray, steps: np.ndarray, n: int) 
             "fwd_mask": fwd_mask, "inv_mask": inv_mask}
 
 
-def masked_mse(pred, target, mask):
-    """Mean over output dims, then over the valid samples (0 when none is valid)."""
+def masked_mse(pred, target, mask, rows=None):
+    """Mean over output dims, then over the valid samples (0 when none is valid).
+
+    With ``rows`` (a boolean row selection), masked entries are zeroed but still counted: the sum
+    over valid entries divided by the number of selected rows (the 2018 code's mean)."""
     per = (pred - target).pow(2).mean(-1)
     m = mask.float()
+    if rows is not None:
+        return (per * m).sum() / rows.float().sum().clamp(min=1.0)
     return (per * m).sum() / m.sum().clamp(min=1.0)
 
 
-def regularizer_losses(model, b, w: dict, n: int, target_fn, groups: dict | None = None) -> dict:
+def regularizer_losses(model, b, w: dict, n: int, target_fn, groups: dict | None = None,
+                       count_masked: bool = False) -> dict:
     """Forward, inverse and action losses of horizon n for beliefs b (N, H).
 
     ``w`` holds torch tensors of :func:`window_targets` (observations already normalized);
     ``target_fn`` maps normalized observations to the regression target (identity, or the
     detached encoder in encoding-space mode). With ``groups`` (name -> boolean row mask) the
     decoders run once over all rows and each group gets its own losses: {name: {term: loss}}.
+    ``count_masked`` counts masked entries in each mean (see :func:`masked_mse`).
     """
     reg, key = model.reg, str(n)
     if n == 1:
@@ -118,5 +125,7 @@ def regularizer_losses(model, b, w: dict, n: int, target_fn, groups: dict | None
     if key in reg.act:
         preds[f"action_{n}"] = (reg.act[key](torch.cat([b, w["fwd_obs"]], -1)), w["fut_acts"].flatten(1), w["fwd_mask"])
     if groups is None:
-        return {k: masked_mse(*v) for k, v in preds.items()}
-    return {g: {k: masked_mse(p, t, m & gm) for k, (p, t, m) in preds.items()} for g, gm in groups.items()}
+        every = torch.ones(b.shape[0], dtype=torch.bool, device=b.device) if count_masked else None
+        return {k: masked_mse(*v, rows=every) for k, v in preds.items()}
+    return {g: {k: masked_mse(p, t, m & gm, rows=gm if count_masked else None) for k, (p, t, m) in preds.items()}
+            for g, gm in groups.items()}

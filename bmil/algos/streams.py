@@ -34,14 +34,21 @@ class EpisodeStreams:
     (obs, act) pairs). The belief of each stream is carried across calls by the trainer.
     """
 
-    def __init__(self, num_streams: int, rng: np.random.Generator):
+    def __init__(self, num_streams: int, rng: np.random.Generator, partition: bool = False):
         self.B = num_streams
         self.rng = rng
+        self.partition = partition
         self.cur: list = [None] * num_streams
         self.pos = np.zeros(num_streams, np.int64)
 
-    def _draw(self, source):
-        return source[int(self.rng.integers(len(source)))]
+    def _draw(self, source, i: int):
+        n = len(source)
+        if not self.partition:
+            return source[int(self.rng.integers(n))]
+        # stream i's own share source[i::B] (with fewer episodes than streams, episode i mod n)
+        if n < self.B:
+            return source[i % n]
+        return source[i + self.B * int(self.rng.integers(len(range(i, n, self.B))))]
 
     def next_batch(self, source, c: int, horizons: list[int] = ()) -> dict:
         """The next c steps of every stream as (c, B, ...) arrays, with regularizer windows.
@@ -54,7 +61,7 @@ class EpisodeStreams:
             t = 0
             while t < c:
                 if self.cur[i] is None or self.pos[i] >= len(self.cur[i][1]):
-                    self.cur[i], self.pos[i] = self._draw(source), 0
+                    self.cur[i], self.pos[i] = self._draw(source, i), 0
                 ep = self.cur[i]
                 s0 = int(self.pos[i])
                 m = min(c - t, len(ep[1]) - s0)

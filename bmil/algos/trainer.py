@@ -31,7 +31,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 import bmil  # noqa: F401  (registers the tasks)
 from bmil.algos import losses as L
-from bmil.algos.config import TrainConfig, paper_timesteps
+from bmil.algos.config import TrainConfig, migrate, paper_timesteps
 from bmil.algos.streams import EpisodeReplay, EpisodeStreams, ObsStack, to_torch
 from bmil.data import load_demos
 from bmil.envs import env_id, parse_task
@@ -82,6 +82,10 @@ class BeliefCarry:
             i += c.h.shape[0]
         return b
 
+    def cut(self) -> None:
+        """Detach here: the next unroll starts from the current (already detached) state."""
+        self.hist.clear()
+
     def state(self):
         return {"h": self.h, "hist": list(self.hist), "K": self.hist.maxlen}
 
@@ -128,6 +132,7 @@ class Trainer:
                                stack_dim=self.obs_dim * self.stack if self.stack > 1 else None).to(self.device)
         self.expert_obs_stack = ObsStack(r.num_expert_streams, self.obs_dim, self.stack) if self.stack > 1 else None
         self.model_params = self.model.model_parameters()
+        self.disc_params = self.model.disc_parameters()
         # foreach: the same update as the per-tensor loop, in a few C++ calls instead of ~5 per tensor
         self.model_opt = torch.optim.RMSprop(self.model_params, lr=cfg.optim.lr, alpha=cfg.optim.alpha,
                                              eps=cfg.optim.eps, foreach=True)
@@ -141,7 +146,13 @@ class Trainer:
         self.replay_carry = BeliefCarry(r.replay_streams, H, r.tbptt_updates, self.device)
         self.disc_carry = BeliefCarry(r.num_envs, H, r.tbptt_updates, self.device)  # GAIL-RR's own recurrent D
         self.disc_expert_carry = BeliefCarry(r.num_expert_streams, H, r.tbptt_updates, self.device)
-        self.expert_streams = EpisodeStreams(r.num_expert_streams, self.rng)
+        self.carries = (self.agent_carry, self.expert_carry, self.replay_carry, self.disc_carry, self.disc_expert_carry)
+        if cfg.loss.grad_clip == "joint" and cfg.loss.imitation_disc == "post_update":
+            raise ValueError("loss.grad_clip=joint clips D together with the model, so both step together: "
+                             "it needs loss.imitation_disc=pre_update")
+        if r.tbptt not in ("sawtooth", "sliding"):
+            raise ValueError(f"rollout.tbptt must be 'sawtooth' or 'sliding', got {r.tbptt!r}")
+        self.expert_streams = EpisodeStreams(r.num_expert_streams, self.rng, partition=r.expert_partition)
         self.replay_streams = EpisodeStreams(r.replay_streams, self.rng)
         self.use_replay = self.model.reg is not None and r.replay_episodes > 0
         self.replay = EpisodeReplay(r.replay_episodes)
@@ -154,6 +165,8 @@ class Trainer:
         self.update = 0
         self.agent_steps = 0
         self.episode_returns: deque = deque(maxlen=100)
+        # the paper's metric: each agent environment's latest finished episode return
+        self.latest_returns = np.full(r.num_envs, np.nan)
         self.episodes_done = 0
         self.last_eval = None
         self.evals: list = []
@@ -231,6 +244,7 @@ class Trainer:
             if done.any():
                 for i in np.flatnonzero(done):
                     self.episode_returns.append(float(self.ep_ret[i]))
+                    self.latest_returns[i] = self.ep_ret[i]
                     self.episodes_done += 1
                     if self.use_replay:
                         self.replay.add(np.stack(self.ep_obs[i]), np.stack(self.ep_act[i]))
@@ -289,10 +303,18 @@ class Trainer:
     def _onestep_windows(self, b: dict) -> dict:
         """Horizon-1 regularizer inputs for a (c, B) batch of stream steps, flattened."""
         f = lambda x: x.reshape(-1, *x.shape[2:])
-        return {"fut_acts": f(b["act"])[:, None], "past_acts": f(b["prev_act"])[:, None],
-                "fwd_obs": f(b["next_obs"]), "inv_obs": f(b["prev_obs"]),
-                "fwd_mask": torch.ones(f(b["first"]).shape[0], dtype=torch.bool, device=self.device),
-                "inv_mask": f(b["first"]) < 0.5}
+        first = f(b["first"])
+        w = {"fut_acts": f(b["act"])[:, None], "past_acts": f(b["prev_act"])[:, None],
+             "fwd_obs": f(b["next_obs"]), "inv_obs": f(b["prev_obs"]),
+             "fwd_mask": torch.ones(first.shape[0], dtype=torch.bool, device=self.device),
+             "inv_mask": first < 0.5}
+        if self.cfg.loss.inverse_first == "first_obs":
+            # at an episode start the inverse term predicts o_0 from (b_0, enc(a_{-1} = 0))
+            start = (first > 0.5)[:, None]
+            w["inv_obs"] = torch.where(start, f(b["obs"]), w["inv_obs"])
+            w["past_acts"] = w["past_acts"] * (~start)[:, None]
+            w["inv_mask"] = torch.ones_like(w["inv_mask"])
+        return w
 
     def _reg_target(self):
         if self.cfg.model.reg_space == "encoding":
@@ -340,6 +362,10 @@ class Trainer:
         return {"bc_loss": loss.item(), "grad_norm": gn, "disc_acc_agent": float("nan"), "disc_acc_expert": float("nan")}
 
     def _iteration(self) -> dict:
+        r = self.cfg.rollout
+        if r.tbptt == "sawtooth" and self.update % r.tbptt_updates == 0:
+            for carry in self.carries:
+                carry.cut()
         if self.bc:
             return self._bc_iteration()
         cfg, model, lc = self.cfg, self.model, self.cfg.loss
@@ -380,7 +406,8 @@ class Trainer:
         acc_ag, acc_ex = L.disc_accuracy(logit_ag.detach(), logit_ex.detach())
         self.disc_opt.zero_grad(set_to_none=True)
         (lc.disc_coef * d_bce).backward()
-        self.disc_opt.step()
+        if lc.imitation_disc == "post_update":  # D steps before L^IM reads it (unclipped)
+            self.disc_opt.step()
 
         # ---- A2C on the belief (task-aware: gradients reach the belief)
         feats = model.features(b_ag, ag["obs_in"], detach_belief=agnostic)
@@ -407,11 +434,16 @@ class Trainer:
 
         # ---- 1-step regularizers on on-policy and expert streams
         if model.reg is not None and lc.onpolicy_reg and 1 in self.horizons:
-            for k in ("next_obs", "prev_obs"):
+            for k in ("next_obs", "prev_obs", "obs"):
                 both[k] = torch.cat([ag[k], ex[k]], 1)
-            is_agent = (torch.arange(b.shape[1], device=self.device) < B).expand(c, -1).reshape(-1)
-            terms = L.regularizer_losses(model, b.reshape(-1, b.shape[-1]), self._onestep_windows(both), 1,
-                                         self._reg_target(), groups={"agent": is_agent, "expert": ~is_agent})
+            flat_b, w = b.reshape(-1, b.shape[-1]), self._onestep_windows(both)
+            count = lc.reg_mask_mean == "all"
+            if lc.onpolicy_reg_mean == "all_rows":
+                terms = {"onpolicy": L.regularizer_losses(model, flat_b, w, 1, self._reg_target(), count_masked=count)}
+            else:
+                is_agent = (torch.arange(b.shape[1], device=self.device) < B).expand(c, -1).reshape(-1)
+                terms = L.regularizer_losses(model, flat_b, w, 1, self._reg_target(),
+                                             groups={"agent": is_agent, "expert": ~is_agent}, count_masked=count)
             for name, group in terms.items():
                 for k, v in group.items():
                     total = total + lc.reg_coef * v
@@ -419,14 +451,29 @@ class Trainer:
         self._check_finite(total, stats)
         self.model_opt.zero_grad(set_to_none=True)
         total.backward()
-        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm, foreach=True))
+        stats["grad_norm"] = self._clip(self._clipped_params())
         self.model_opt.step()
+        if lc.imitation_disc == "pre_update":
+            self.disc_opt.step()
 
         # ---- off-policy regularization on replayed agent episodes
         if self.use_replay and len(self.replay) >= r.replay_streams:
             for _ in range(r.offpolicy_updates):
                 stats.update(self._offpolicy_update())
         return stats
+
+    def _clipped_params(self) -> list:
+        """The parameters whose gradients share one norm clip: the model's, and D's too when joint
+        (in the off-policy step D's gradients are then those of this iteration's D loss, as in the
+        2018 code, which did not zero them there)."""
+        if self.cfg.loss.grad_clip == "joint":
+            return self.model_params + self.disc_params
+        return self.model_params
+
+    def _clip(self, params) -> float:
+        """Clip the gradients' joint norm at loss.max_grad_norm; returns the norm before clipping."""
+        return float(torch.nn.utils.clip_grad_norm_([p for p in params if p.grad is not None],
+                                                    self.cfg.loss.max_grad_norm, foreach=True))
 
     def _offpolicy_update(self) -> dict:
         cfg, model, lc = self.cfg, self.model, self.cfg.loss
@@ -443,13 +490,13 @@ class Trainer:
         for n in self.horizons:
             w = {k: v.reshape(-1, *v.shape[2:]) for k, v in bt[f"win{n}"].items()}
             w["fwd_mask"], w["inv_mask"] = w["fwd_mask"] > 0.5, w["inv_mask"] > 0.5
-            for k, v in L.regularizer_losses(model, b, w, n, tf).items():
+            for k, v in L.regularizer_losses(model, b, w, n, tf, count_masked=lc.reg_mask_mean == "all").items():
                 total = total + lc.reg_coef * v
                 stats[f"reg_replay_{k}"] = v.item()
         self._check_finite(total, stats)
         self.model_opt.zero_grad(set_to_none=True)
         total.backward()
-        torch.nn.utils.clip_grad_norm_(self.model_params, lc.max_grad_norm, foreach=True)
+        stats["grad_norm_replay"] = self._clip(self._clipped_params())
         self.model_opt.step()
         return stats
 
@@ -487,6 +534,7 @@ class Trainer:
                     "torch": torch.get_rng_state(), "python": random.getstate(), "np_global": np.random.get_state()},
             "counters": {"update": self.update, "agent_steps": self.agent_steps, "episodes_done": self.episodes_done,
                          "elapsed": self.elapsed, "bc_samples": self.bc_samples},
+            "latest_returns": self.latest_returns.copy(),
             "episode_returns": list(self.episode_returns), "evals": self.evals, "commit": self.commit,
         }
 
@@ -501,8 +549,7 @@ class Trainer:
             s = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as e:  # a checkpoint is written atomically, so this is a foreign or damaged file
             raise ValueError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from e
-        saved, now = s["config"], self.cfg.to_dict()
-        saved["model"].setdefault("clip_actions", False)  # checkpoints from before the option read raw samples
+        saved, now = migrate(s["config"]), self.cfg.to_dict()
         diff = [f"{sec}.{k}: {saved[sec][k]!r} in the checkpoint, {now[sec][k]!r} now"
                 for sec in ("model", "loss", "optim", "rollout") for k in now[sec] if saved[sec].get(k) != now[sec][k]]
         diff += [f"{k}: {saved[k]!r} in the checkpoint, {now[k]!r} now" for k in ("algo", "task", "seed", "demos_path")
@@ -531,6 +578,8 @@ class Trainer:
         self.update, self.agent_steps, self.episodes_done, self.elapsed = (cnt[k] for k in ("update", "agent_steps", "episodes_done", "elapsed"))
         self.bc_samples = cnt.get("bc_samples", 0)
         self.episode_returns = deque(s["episode_returns"], maxlen=100)
+        if "latest_returns" in s:
+            self.latest_returns = np.asarray(s["latest_returns"], float).copy()
         self.evals = s["evals"]
         # Environments cannot be checkpointed mid-episode: they restart, seeded from the update count.
         self._reset_envs(seed=self.cfg.seed * 1000 + 7919 * self.update, update_rms=False)
@@ -587,7 +636,8 @@ class Trainer:
                     ret = float(np.mean(list(self.episode_returns)[-10:])) if self.episode_returns else float("nan")
                     row = {"update": self.update, "agent_steps": self.agent_steps, "bc_samples": self.bc_samples,
                            "paper_timesteps": paper_timesteps(self.agent_steps, self.cfg), "lr": lr,
-                           "train_return": ret, "episodes": self.episodes_done, "steps_per_s": sps,
+                           "train_return": ret, "paper_return": self._paper_return(),
+                           "episodes": self.episodes_done, "steps_per_s": sps,
                            "replay_episodes": len(self.replay), **stats}
                     if fields is None:
                         fields = list(row.keys()) + ["eval_return_stochastic", "eval_return_deterministic"]
@@ -624,6 +674,12 @@ class Trainer:
         writer.close()
         return summary
 
+    def _paper_return(self) -> float:
+        """The paper's reported metric: the mean over the agent environments of each one's latest
+        finished training episode (stochastic policy, true reward); NaN before any has finished."""
+        done = self.latest_returns[np.isfinite(self.latest_returns)]
+        return float(done.mean()) if len(done) else float("nan")
+
     def _eval_and_record(self) -> dict:
         run = self.cfg.run
         ev = {"agent_steps": self.agent_steps,
@@ -639,30 +695,45 @@ class Trainer:
                                      f"the last good checkpoint in {self.out} is kept")
 
     def finish(self) -> dict:
-        """Final evaluation, final weights and summary.json."""
-        last = self.evals[-1] if self.evals else None
-        # the periodic evaluation may already have run at this very step
-        ev = last if last is not None and last["agent_steps"] == self.agent_steps else self._eval_and_record()
+        """Final evaluation (run.final_eval_episodes on seeds training never uses), final weights and
+        summary.json."""
+        run = self.cfg.run
+        final = {"agent_steps": self.agent_steps, "episodes": run.final_eval_episodes, "seed": run.final_eval_seed,
+                 "stochastic": self.evaluate(run.final_eval_episodes, False, run.final_eval_seed),
+                 "deterministic": self.evaluate(run.final_eval_episodes, True, run.final_eval_seed)}
         save_policy(self.out / "model.pt", self)
         recent = list(self.episode_returns)[-10:]
+        st, de = final["stochastic"], final["deterministic"]
         summary = {
             "algo": self.cfg.algo, "task": self.cfg.task, "seed": self.cfg.seed, "agent_steps": self.agent_steps,
             "bc_samples": self.bc_samples,
             "paper_timesteps": paper_timesteps(self.agent_steps, self.cfg),
-            "final_return_mean": ev["stochastic"]["return_mean"], "final_return_std": ev["stochastic"]["return_std"],
-            "final_return_deterministic_mean": ev["deterministic"]["return_mean"],
-            "final_return_deterministic_std": ev["deterministic"]["return_std"],
-            "eval_episodes": self.cfg.run.eval_episodes, "eval_seed": 10_000,
+            "final_return_mean": st["return_mean"], "final_return_std": st["return_std"],
+            "final_return_sem": st["return_std"] / math.sqrt(max(st["episodes"] - 1, 1)),
+            "final_return_deterministic_mean": de["return_mean"], "final_return_deterministic_std": de["return_std"],
+            "eval_episodes": run.final_eval_episodes, "eval_seed": run.final_eval_seed,
+            "paper_return_last1pct": self._paper_metric_tail(0.01),
             "train_return_last10": float(np.mean(recent)) if recent else None,
             "expert_return": self.expert_return, "train_seconds": self.elapsed,
             "agent_steps_per_s": self.agent_steps / max(self.elapsed, 1e-9) if not self.bc else None,
-            "commit": self.commit, "config": self.cfg.to_dict(), "evals": self.evals,
+            "commit": self.commit, "config": self.cfg.to_dict(), "final_eval": final, "evals": self.evals,
         }
         write_json(self.out / "summary.json", summary)
-        print(f"final return ({self.cfg.run.eval_episodes} episodes): stochastic {summary['final_return_mean']:.1f} "
-              f"+- {summary['final_return_std']:.1f}, deterministic {summary['final_return_deterministic_mean']:.1f} "
-              f"(expert {self.expert_return:.1f})")
+        print(f"final return ({run.final_eval_episodes} episodes, seeds from {run.final_eval_seed}): stochastic "
+              f"{summary['final_return_mean']:.1f} +- {summary['final_return_std']:.1f}, deterministic "
+              f"{summary['final_return_deterministic_mean']:.1f} (expert {self.expert_return:.1f})")
         return summary
+
+    def _paper_metric_tail(self, frac: float) -> float | None:
+        """Mean of the logged paper metric over the last ``frac`` of training (metrics.csv rows)."""
+        path = self.out / "metrics.csv"
+        if not path.exists():
+            return None
+        with open(path) as f:
+            rows = [r for r in csv.DictReader(f) if r.get("paper_return") not in (None, "", "nan")]
+        start = self._progress() * (1 - frac)
+        vals = [float(r["paper_return"]) for r in rows if int(r["agent_steps"]) >= start]
+        return float(np.mean(vals)) if vals else None
 
 
 def save_policy(path: Path, tr: Trainer) -> None:
