@@ -26,7 +26,7 @@ def run(task: str, updates: int, algo: str, sets: list[str] = ()) -> dict:
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d)
         # replay streams go live after 32 episodes; fill it from the run itself first
-        rows = [tr._iteration() for _ in range(updates)]
+        rows = [tr.update() for _ in range(updates)]
         with torch.no_grad():
             params = float(sum(p.double().sum() for p in tr.model.parameters()))
     return {"task": task, "algo": algo, "updates": updates, "param_sum": params,

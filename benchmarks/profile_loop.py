@@ -23,9 +23,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 PHASES = {  # label -> (file suffix, function name) whose cumulative time is the phase
     "environment step": ("bmil/envs/vector.py", "step"),
-    "rollout (acting + env)": ("bmil/algos/trainer.py", "_rollout"),
-    "off-policy update": ("bmil/algos/trainer.py", "_offpolicy_update"),
-    "expert batch": ("bmil/algos/trainer.py", "_expert_batch"),
+    "rollout (acting + env)": ("bmil/algos/collector.py", "collect"),
+    "off-policy update": ("bmil/algos/update.py", "replay_step"),
+    "expert and replay batches": ("bmil/algos/sources.py", "next_batch"),
     "stream batches (numpy)": ("bmil/algos/streams.py", "next_batch"),
     "backward passes": ("torch/_tensor.py", "backward"),
     "optimizer steps": ("torch/optim/rmsprop.py", "step"),
@@ -56,14 +56,14 @@ def main() -> None:
     tr = Trainer(cfg, tmp / "run")
     t0 = time.perf_counter()
     while tr.use_replay and len(tr.replay) < cfg.rollout.replay_streams and time.perf_counter() - t0 < 60:
-        tr._iteration()  # warm-up: until every regularizer runs
+        tr.update()  # warm-up: until every regularizer runs
     for _ in range(5):
-        tr._iteration()
+        tr.update()
     prof = cProfile.Profile()
     t0 = time.perf_counter()
     prof.enable()
     for _ in range(a.iterations):
-        tr._iteration()
+        tr.update()
     prof.disable()
     total = (time.perf_counter() - t0) / a.iterations * 1000
     steps = cfg.rollout.num_envs * cfg.rollout.rollout_len

@@ -87,12 +87,12 @@ def trainer_rate(algo: str, task: str, seconds: float, demos: str | None, warmup
         t0 = time.perf_counter()
         # warm-up: until the replay streams are live (so every regularizer runs), or 60 s
         while tr.use_replay and len(tr.replay) < max(warmup_episodes, cfg.rollout.replay_streams) and time.perf_counter() - t0 < 60:
-            tr._iteration()
+            tr.update()
         for _ in range(5):
-            tr._iteration()
+            tr.update()
         s0, t0 = tr.agent_steps, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            tr._iteration()
+            tr.update()
         rate = (tr.agent_steps - s0) / (time.perf_counter() - t0)
         return {"steps_per_s": rate, "replay_episodes": len(tr.replay)}
 
@@ -141,7 +141,7 @@ def memory_child(task: str, demos: str | None, iterations: int) -> None:
             tr.replay.add(rng.normal(size=(T + 1, tr.obs_dim)).astype(np.float32),
                           rng.normal(size=(T, tr.act_dim)).astype(np.float32))
         for _ in range(iterations):
-            tr._iteration()
+            tr.update()
         print(json.dumps({"peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                           "replay_episodes": len(tr.replay), "replay_steps": len(tr.replay) * T}))
 

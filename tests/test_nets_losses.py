@@ -4,6 +4,7 @@ import torch
 
 from bmil.algos import losses as L
 from bmil.algos.config import ModelConfig
+from bmil.nets.beliefs import BELIEFS, tree_map
 from bmil.nets.model import BMILModel
 
 OBS, ACT = 3, 2
@@ -18,7 +19,7 @@ def test_shapes():
     m = make_model()
     T, B = 5, 4
     obs, act = torch.randn(T, B, OBS), torch.randn(T, B, ACT)
-    b = m.belief.unroll(obs, act, torch.zeros(B, 256), torch.zeros(T, B))
+    b, _ = m.belief.unroll(obs, act, m.belief.initial_state(B), torch.zeros(T, B))
     assert b.shape == (T, B, 256)
     f = m.features(b, obs, False)
     assert f.shape == (T, B, 256 + OBS)
@@ -122,7 +123,7 @@ def _imitation_grad(detach_belief: bool):
     m = make_model()
     T, B = 4, 3
     obs, act = torch.randn(T, B, OBS), torch.randn(T, B, ACT)
-    b = m.belief.unroll(obs, act, torch.zeros(B, 256), torch.zeros(T, B))
+    b, _ = m.belief.unroll(obs, act, m.belief.initial_state(B), torch.zeros(T, B))
     x = m.disc_features(b, None, obs, detach_belief=detach_belief)
     logits = m.disc(x, act, detach_action_encoding=True)
     im = L.belief_imitation_loss(logits[:2].flatten(), logits[2:].flatten(), torch.zeros(2 * B), torch.ones(2 * B))
@@ -133,7 +134,7 @@ def _imitation_grad(detach_belief: bool):
 def test_imitation_loss_reaches_belief_only_when_attached():
     m = _imitation_grad(detach_belief=False)
     assert m.belief.cell.weight_ih.grad is not None and m.belief.cell.weight_ih.grad.abs().sum() > 0
-    assert m.belief.obs_enc[0].weight.grad.abs().sum() > 0
+    assert m.encoder.obs[0].weight.grad.abs().sum() > 0
     assert m.disc.act_enc[0].weight.grad is None  # the action encoding is detached
     m = _imitation_grad(detach_belief=True)
     assert m.belief.cell.weight_ih.grad is None
@@ -150,7 +151,7 @@ def test_regularizer_gradients_reach_belief():
     prev = torch.cat([torch.zeros(1, B, ACT), a[:-1]])
     first = torch.zeros(T, B)
     first[0] = 1
-    b = m.belief.unroll(o, prev, torch.zeros(B, 256), first)[:, 0]
+    b = m.belief.unroll(o, prev, m.belief.initial_state(B), first)[0][:, 0]
     for n in m.cfg.horizons():
         w = {k: torch.as_tensor(v) for k, v in L.window_targets(obs_np, act_np, np.arange(T), n).items()}
         w["fwd_obs"], w["inv_obs"] = w["fwd_obs"].float(), w["inv_obs"].float()
@@ -161,22 +162,25 @@ def test_regularizer_gradients_reach_belief():
             m.zero_grad()
             v.backward(retain_graph=True)
             assert m.belief.cell.weight_ih.grad.abs().sum() > 0, name
-            assert m.belief.obs_enc[0].weight.grad.abs().sum() > 0, name
+            assert m.encoder.obs[0].weight.grad.abs().sum() > 0, name
 
 
-def test_belief_resets_at_episode_start():
-    m = make_model()
+@pytest.mark.parametrize("kind", list(BELIEFS))
+def test_belief_resets_at_episode_start(kind):
+    m = make_model(belief=kind)
     obs, prev = torch.randn(2, OBS), torch.randn(2, ACT)
-    h = torch.randn(2, 256)
-    reset = m.belief.step(obs, prev, h, torch.ones(2))
-    fresh = m.belief.step(obs, torch.zeros(2, ACT), torch.zeros(2, 256), torch.zeros(2))
+    _, state = m.belief.step(torch.randn(2, OBS), torch.randn(2, ACT), m.belief.initial_state(2), torch.ones(2))
+    reset, _ = m.belief.step(obs, prev, state, torch.ones(2))
+    fresh, _ = m.belief.step(obs, torch.zeros(2, ACT), m.belief.initial_state(2), torch.zeros(2))
     torch.testing.assert_close(reset, fresh)
-    carried = m.belief.step(obs, prev, h, torch.zeros(2))
+    carried, _ = m.belief.step(obs, prev, state, torch.zeros(2))
     assert not torch.allclose(carried, reset)
     # the reset also cuts the gradient to the previous belief
-    h.requires_grad_(True)
-    m.belief.step(obs, prev, h, torch.ones(2)).sum().backward()
-    assert h.grad.abs().sum() == 0
+    state = tree_map(lambda x: x.detach().requires_grad_(True), state)
+    leaves = []
+    tree_map(leaves.append, state)
+    m.belief.step(obs, prev, state, torch.ones(2))[0].sum().backward()
+    assert all(x.grad is None or x.grad.abs().sum() == 0 for x in leaves)
 
 
 def test_streams_flag_episode_starts():
@@ -195,19 +199,28 @@ def test_streams_flag_episode_starts():
     np.testing.assert_array_equal(b2["obs"][:, 0, 0], [2, 0])
 
 
-def test_unroll_equals_stepping():
-    m = make_model()
-    T, B = 6, 3
+@pytest.mark.parametrize("kind", list(BELIEFS))
+def test_unroll_equals_stepping(kind):
+    """Every registered belief module: one unroll over T steps is T calls of step, episode starts
+    inside the window included, and the state it ends in is the one stepping ends in."""
+    m = make_model(belief=kind, attention_window=4)
+    T, B = 9, 3
     obs, act = torch.randn(T, B, OBS), torch.randn(T, B, ACT)
     first = torch.zeros(T, B)
-    first[0], first[3, 1] = 1, 1
-    h0 = torch.randn(B, 256)
-    seq = m.belief.unroll(obs, act, h0, first)
-    h, steps = h0, []
+    first[0], first[3, 1], first[7, 2] = 1, 1, 1
+    _, s0 = m.belief.unroll(torch.randn(5, B, OBS), torch.randn(5, B, ACT), m.belief.initial_state(B), torch.zeros(5, B))
+    seq, s_end = m.belief.unroll(obs, act, s0, first)
+    s, steps = s0, []
     for t in range(T):
-        h = m.belief.step(obs[t], act[t], h, first[t])
-        steps.append(h)
-    torch.testing.assert_close(seq, torch.stack(steps), rtol=1e-5, atol=1e-6)
+        b, s = m.belief.step(obs[t], act[t], s, first[t])
+        steps.append(b)
+    # the same function; batched and step-by-step matrix products round differently (~1e-6)
+    torch.testing.assert_close(seq, torch.stack(steps), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(s_end, s, rtol=1e-4, atol=1e-5)
+    # and split at any point, the second part picks up from the first's state
+    b1, mid = m.belief.unroll(obs[:4], act[:4], s0, first[:4])
+    b2, _ = m.belief.unroll(obs[4:], act[4:], mid, first[4:])
+    torch.testing.assert_close(torch.cat([b1, b2]), seq, rtol=1e-4, atol=1e-5)
 
 
 def test_stream_windows_match_window_targets():

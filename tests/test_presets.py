@@ -21,7 +21,7 @@ def build(algo, tmp_path, task=TASK):
     tr = Trainer(cfg, tmp_path / algo)
     # two short replayed episodes so the off-policy update runs too
     import numpy as np
-    for T in (15, 20):
+    for T in (15, 20) if tr.replay is not None else ():
         tr.replay.add(np.random.randn(T + 1, tr.obs_dim).astype(np.float32), np.random.randn(T, tr.act_dim).astype(np.float32))
     return tr
 
@@ -30,7 +30,7 @@ def grads_after(tr):
     """Which parts move in one iteration."""
     parts = {name: [p.detach().clone() for p in getattr(tr.model, name).parameters()]
              for name in ("belief", "actor", "critic", "disc", "disc_belief", "reg") if getattr(tr.model, name) is not None}
-    stats = tr._iteration()
+    stats = tr.update()
     moved = {name: any(not torch.equal(a, b) for a, b in zip(ps, getattr(tr.model, name).parameters()))
              for name, ps in parts.items()}
     return moved, stats
@@ -72,7 +72,7 @@ def test_gail_stack(tmp_path):
     tr = build("gail-stack", tmp_path)
     assert tr.model.actor.body[0].in_features == 4 * OBS and tr.model.disc.body[0].in_features == 4 * OBS + 64
     grads_after(tr)
-    roll = tr._rollout()
+    roll = tr.collector.collect()
     assert roll["obs_in"].shape == (5, 3, 4 * OBS)
     # the newest observation comes first; the previous one follows (within an episode)
     t = 2
@@ -120,7 +120,7 @@ def test_single_regularizer(tmp_path, algo, term):
 @pytest.mark.parametrize("algo,horizons", [("bmil-k1", {1}), ("bmil-k1-10", {1, 11})])
 def test_k_presets(tmp_path, algo, horizons):
     tr = build(algo, tmp_path)
-    assert set(tr.horizons) == horizons
+    assert set(tr.updater.horizons) == horizons
     moved, stats = grads_after(tr)
     assert {int(t.split("_")[1]) for t in reg_terms(stats)} == horizons
 
@@ -159,5 +159,5 @@ def test_ant_log_std_init_and_entropy_bonus(tmp_path):
     assert ent.shape == (4,) and torch.allclose(ent, torch.full((4,), 2 * (-1.0 + 0.5 * np.log(2 * np.pi * np.e))))
     cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
     override(cfg, ["rollout.num_envs=3", "rollout.num_expert_streams=2", "rollout.num_demos=3", "loss.entropy_coef=0.01"])
-    stats = Trainer(cfg, tmp_path)._iteration()
+    stats = Trainer(cfg, tmp_path).update()
     assert stats["entropy"] == pytest.approx(1 * (0.0 + 0.5 * np.log(2 * np.pi * np.e)), rel=1e-3)

@@ -9,7 +9,9 @@ import pytest
 import torch
 
 from bmil.algos.presets import make_config, override
+from bmil.algos.carry import BeliefCarry
 from bmil.algos.trainer import NonFiniteError, Trainer
+from bmil.nets.beliefs import BELIEFS, InputEncoder
 
 TASK = "InvertedPendulum-P"
 
@@ -34,7 +36,7 @@ def test_same_seed_same_first_updates(tmp_path):
     a, b = Trainer(small_config(), tmp_path / "a"), Trainer(small_config(), tmp_path / "b")
     c = Trainer(small_config(seed=1), tmp_path / "c")
     for _ in range(3):
-        sa, sb, _ = a._iteration(), b._iteration(), c._iteration()
+        sa, sb, _ = a.update(), b.update(), c.update()
     assert sa == sb
     for pa, pb in zip(a.model.parameters(), b.model.parameters()):
         torch.testing.assert_close(pa, pb, rtol=0, atol=0)
@@ -45,14 +47,14 @@ def test_task_aware_imitation_and_a2c_reach_the_belief(tmp_path):
     # no regularizers: only A2C and L^IM can move the belief
     tr = Trainer(small_config(**{"loss.reg_coef": 0.0, "loss.onpolicy_reg": "false"}), tmp_path)
     before = params(tr.model, "belief")
-    tr._iteration()
+    tr.update()
     assert changed(before, tr.model, "belief")
     # L^IM alone (A2C detached from the belief is the task-agnostic wiring): still reaches it
     tr2 = Trainer(small_config(**{"loss.reg_coef": 0.0, "loss.onpolicy_reg": "false", "loss.value_coef": 0.0}),
                   tmp_path / "2")
     tr2.model.actor.mean.weight.data.zero_()
     before = params(tr2.model, "belief")
-    stats = tr2._iteration()
+    stats = tr2.update()
     assert "imitation_loss" in stats and changed(before, tr2.model, "belief")
 
 
@@ -62,14 +64,14 @@ def test_detached_belief_gets_no_imitation_gradient(tmp_path):
     tr = Trainer(cfg, tmp_path)
     before = params(tr.model, "belief")
     disc_before = params(tr.model, "disc")
-    stats = tr._iteration()
+    stats = tr.update()
     assert "imitation_loss" not in stats
     assert not changed(before, tr.model, "belief")
     assert changed(disc_before, tr.model, "disc")  # D itself still learns
     # with L^AR on, the belief learns from the forward prediction only
     tr = Trainer(small_config("task-agnostic"), tmp_path / "b")
     before = params(tr.model, "belief")
-    stats = tr._iteration()
+    stats = tr.update()
     assert changed(before, tr.model, "belief")
     assert {k for k in stats if k.startswith("reg_")} == {"reg_onpolicy_forward_1"}
 
@@ -79,7 +81,7 @@ def test_offpolicy_regularizers_run_on_replay(tmp_path):
     # two fake finished episodes in the replay
     for T in (12, 20):
         tr.replay.add(np.random.randn(T + 1, tr.obs_dim).astype(np.float32), np.random.randn(T, tr.act_dim).astype(np.float32))
-    stats = tr._iteration()
+    stats = tr.update()
     for term in ("forward", "inverse", "action"):
         assert f"reg_replay_{term}_1" in stats and f"reg_replay_{term}_6" in stats
     noreg = Trainer(small_config("bmil-noreg"), tmp_path / "n")
@@ -91,7 +93,7 @@ def test_nonfinite_stops_with_clear_message(tmp_path):
     with torch.no_grad():
         tr.model.critic[0].weight.fill_(float("nan"))
     with pytest.raises(NonFiniteError, match="non-finite loss at update 0"):
-        tr._iteration()
+        tr.update()
 
 
 def test_steps_accounting(tmp_path):
@@ -101,7 +103,7 @@ def test_steps_accounting(tmp_path):
     assert agent_steps_for(10_000_000, cfg) == 7_500_000
     assert paper_timesteps(7_500_000, cfg) == 10_000_000
     tr = Trainer(small_config(), tmp_path)
-    tr._iteration()
+    tr.update()
     assert tr.agent_steps == 4 * 5
 
 
@@ -125,7 +127,7 @@ def test_kill_and_resume_subprocess(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     saved = torch.load(ckpt, weights_only=False)
-    step_at_ckpt = saved["counters"]["agent_steps"]
+    step_at_ckpt = saved["collector"]["steps"]
     assert 0 < step_at_ckpt < 3000
     r = subprocess.run(_cli(*args, "--resume"), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -140,7 +142,7 @@ def test_kill_and_resume_subprocess(tmp_path):
 
 def test_resume_refuses_a_different_config(tmp_path):
     tr = Trainer(small_config(), tmp_path)
-    tr._iteration()
+    tr.update()
     tr.save_checkpoint()
     other = Trainer(small_config(**{"model.window": "paper"}), tmp_path)
     with pytest.raises(ValueError, match=r"different configuration.*model.window: 'original' in the checkpoint, 'paper' now"):
@@ -164,40 +166,38 @@ def test_sigterm_writes_a_checkpoint_and_exits_cleanly(tmp_path):
     assert p.returncode == 0, stdout
     assert "checkpoint written to" in stdout and "--resume" in stdout
     saved = torch.load(out / "checkpoint.pt", weights_only=False)
-    assert saved["counters"]["agent_steps"] > 0 and not (out / "summary.json").exists()
+    assert saved["collector"]["steps"] > 0 and not (out / "summary.json").exists()
 
 
 def test_envpool_backend_trains(tmp_path):
     pytest.importorskip("envpool")
     tr = Trainer(small_config(**{"rollout.env_backend": "envpool"}), tmp_path)
     for _ in range(3):
-        stats = tr._iteration()
+        stats = tr.update()
     assert tr.agent_steps == 3 * 4 * 5 and np.isfinite(stats["policy_loss"])
 
 
+@pytest.mark.parametrize("kind", ["gru", "lstm", "transformer"])
 @pytest.mark.parametrize("K", [1, 3])
-def test_joint_unroll_equals_one_unroll_per_group(K):
-    """Agent and expert streams share GRU calls; each group's beliefs and carried state are those of
-    its own unroll, over TBPTT histories of K windows, also when the histories differ in length."""
-    from bmil.algos.trainer import BeliefCarry
-    from bmil.nets.model import Belief
-
+def test_joint_unroll_equals_one_unroll_per_group(K, kind):
+    """Agent and expert streams share belief calls; each group's beliefs and carried state are those
+    of its own unroll, over TBPTT histories of K windows, also when the histories differ in length."""
     torch.manual_seed(0)
-    belief = Belief(3, 2, hidden=16)
+    belief = BELIEFS[kind](InputEncoder(3, 2, (8, 8), 8), hidden=16, window=4)
     T, sizes = 4, (5, 2)
-    joint = [BeliefCarry(B, 16, K) for B in sizes]
-    alone = [BeliefCarry(B, 16, K) for B in sizes]
+    joint = [BeliefCarry(belief, B, K) for B in sizes]
+    alone = [BeliefCarry(belief, B, K) for B in sizes]
     for it in range(K + 2):
         if it == 2:  # a resume clears the agent's history only
             joint[0].hist.clear()
             alone[0].hist.clear()
         data = [(torch.randn(T, B, 3), torch.randn(T, B, 2), (torch.rand(T, B) < 0.3).float()) for B in sizes]
-        b = BeliefCarry.unroll_many(belief, joint, *zip(*data))
-        parts = [c.unroll(belief, *d) for c, d in zip(alone, data)]
+        b = BeliefCarry.unroll_many(joint, *zip(*data))
+        parts = [c.unroll(*d) for c, d in zip(alone, data)]
         assert b.shape == (T, sum(sizes), 16)
         torch.testing.assert_close(b, torch.cat(parts, 1))
         for j, a in zip(joint, alone):
-            torch.testing.assert_close(j.h, a.h)
+            torch.testing.assert_close(j.state, a.state)
             assert len(j.hist) == len(a.hist)
 
 
@@ -208,16 +208,16 @@ def test_cuda_run_matches_cpu_and_resumes(tmp_path):
     rows = {}
     for dev in ("cpu", "cuda"):
         tr = Trainer(small_config(**{"run.device": dev}), tmp_path / dev)
-        rows[dev] = [tr._iteration() for _ in range(3)]
+        rows[dev] = [tr.update() for _ in range(3)]
     for a, b in zip(rows["cpu"], rows["cuda"]):
         for k in ("disc_loss", "policy_loss", "value_loss"):
             assert abs(a[k] - b[k]) <= 1e-3 * (abs(a[k]) + 1e-3), k
     tr.save_checkpoint()
     again = Trainer(small_config(**{"run.device": "cuda"}), tmp_path / "cuda")
     again.load_checkpoint(tmp_path / "cuda" / "checkpoint.pt")
-    assert again.expert_carry.h.device.type == "cuda"
-    torch.testing.assert_close(again.expert_carry.h, tr.expert_carry.h)
-    assert np.isfinite(again._iteration()["disc_loss"])
+    assert again.expert.carry.state.device.type == "cuda"
+    torch.testing.assert_close(again.expert.carry.state, tr.expert.carry.state)
+    assert np.isfinite(again.update()["disc_loss"])
 
 
 @pytest.mark.parametrize("clip", [True, False])
@@ -226,16 +226,16 @@ def test_networks_read_executed_actions(tmp_path, clip):
     environment executed (clipped to the box), unless model.clip_actions is off."""
     cfg = small_config(**{"model.log_std_init": 1.5, "model.clip_actions": str(clip).lower()})
     tr = Trainer(cfg, tmp_path)
-    roll = tr._rollout()
-    low, high = tr.act_low, tr.act_high
+    roll = tr.collector.collect()
+    low, high = tr.action_space.low, tr.action_space.high
     outside = (roll["act"] < low) | (roll["act"] > high)
     assert outside.any()  # std e^1.5 on a [-3, 3] box
     if clip:
         np.testing.assert_array_equal(roll["act_model"], np.clip(roll["act"], low, high))
-        assert (np.abs(roll["prev_act"]) <= high).all() and (np.abs(tr.prev_act) <= high).all()
+        assert (np.abs(roll["prev_act"]) <= high).all() and (np.abs(tr.collector.prev_act) <= high).all()
     else:
         np.testing.assert_array_equal(roll["act_model"], roll["act"])
     while len(tr.replay) == 0:
-        tr._rollout()
+        tr.collector.collect()
     inside = all((np.abs(a) <= high).all() for _, a in tr.replay.episodes)
     assert inside == clip

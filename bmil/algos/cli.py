@@ -32,15 +32,15 @@ def cmd_train(args) -> None:
 
 
 def cmd_eval(args) -> None:
-    from bmil.algos.trainer import evaluate_model, load_policy
-    from bmil.envs import env_id
-    from pathlib import Path
+    from bmil.algos.evaluation import run_episodes
+    from bmil.algos.policy import BMILPolicy
 
-    path = Path(args.run)
-    cfg, model, rms = load_policy(path / "model.pt" if path.is_dir() else path)
-    res = evaluate_model(model, env_id(cfg.task), rms, cfg.rollout.obs_clip, args.episodes,
-                         deterministic=args.deterministic, seed=args.seed)
-    res.update(algo=cfg.algo, task=cfg.task, seed=cfg.seed, deterministic=args.deterministic)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    policy = BMILPolicy.load(args.run)
+    cfg = policy.config
+    res = run_episodes(policy, cfg.task, args.episodes, deterministic=args.deterministic, seed=args.seed)
+    res.update(algo=cfg.algo, task=cfg.task, seed=cfg.seed, eval_seed=args.seed)
     if args.json:
         print(json.dumps(res, indent=2))
     else:

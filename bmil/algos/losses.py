@@ -112,8 +112,8 @@ def regularizer_losses(model, b, w: dict, n: int, target_fn, groups: dict | None
     """
     reg, key = model.reg, str(n)
     if n == 1:
-        fut_code = model.belief.act_enc(w["fut_acts"][:, 0])
-        past_code = model.belief.act_enc(w["past_acts"][:, 0])
+        fut_code = model.encoder.act(w["fut_acts"][:, 0])
+        past_code = model.encoder.act(w["past_acts"][:, 0])
     else:
         fut_code = reg.fut_enc[key](w["fut_acts"]) if key in reg.fut_enc else None
         past_code = reg.past_enc[key](w["past_acts"]) if key in reg.past_enc else None

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-from bmil.algos.config import TrainConfig
+from bmil.algos.config import ConfigError, TrainConfig, set_field, validate
 
 PRESETS: dict[str, tuple[str, Callable[[TrainConfig], None]]] = {}
 
@@ -73,7 +73,7 @@ def _no_belief_sharing(cfg):
 
 @preset("gail", "GAIL: feed-forward policy and discriminator on (o_t, a_t), no belief module")
 def _gail(cfg):
-    cfg.model.belief = False
+    cfg.model.belief = "none"
     cfg.model.policy_reads_belief = False
     _no_belief_sharing(cfg)
 
@@ -141,25 +141,11 @@ def list_presets() -> list[dict]:
 
 
 def override(cfg: TrainConfig, assignments: list[str]) -> TrainConfig:
-    """Apply 'section.field=value' overrides (e.g. 'model.window=paper', 'rollout.num_envs=8')."""
-    import json
-
+    """Apply 'section.field=value' overrides (e.g. 'model.window=paper', 'rollout.num_envs=8'), each
+    converted to the field's type and checked against its allowed values; then the whole config."""
     for a in assignments or []:
-        if "=" not in a or "." not in a.split("=", 1)[0]:
-            raise ValueError(f"override {a!r} must look like section.field=value")
-        key, val = a.split("=", 1)
-        sec, name = key.split(".", 1)
-        obj = getattr(cfg, sec, None)
-        if obj is None or not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
-            raise ValueError(f"unknown config field {key!r}")
-        cur = getattr(obj, name)
-        try:
-            parsed = json.loads(val)
-        except json.JSONDecodeError:
-            parsed = val
-        if isinstance(cur, bool) and not isinstance(parsed, bool):
-            raise ValueError(f"{key} needs true or false, got {val!r}")
-        if isinstance(cur, float) and isinstance(parsed, int):
-            parsed = float(parsed)
-        setattr(obj, name, parsed)
-    return cfg
+        key, eq, val = a.partition("=")
+        if not eq or not key:
+            raise ConfigError(f"override {a!r} must look like section.field=value (e.g. rollout.num_envs=8)")
+        set_field(cfg, key.strip(), val.strip())
+    return validate(cfg)

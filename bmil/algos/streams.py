@@ -118,13 +118,19 @@ class ObsStack:
         self.past = np.zeros((num_streams, size - 1, obs_dim), np.float32)
 
     def push(self, obs: np.ndarray, first: np.ndarray) -> np.ndarray:
-        self.past[first > 0.5] = 0.0
-        out = np.concatenate([obs[:, None], self.past], 1)
-        self.past = out[:, :-1].copy()
-        return out.reshape(len(obs), -1)
+        out, self.past = stack_obs(self.past, obs, first)
+        return out
 
     def window(self, obs: np.ndarray, first: np.ndarray) -> np.ndarray:
         return np.stack([self.push(obs[t], first[t]) for t in range(len(obs))])
+
+
+def stack_obs(past: np.ndarray, obs: np.ndarray, first: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """o_t on top of the previous observations (zeros before an episode's start): (input, new past)."""
+    past = past.copy()
+    past[first > 0.5] = 0.0
+    out = np.concatenate([obs[:, None], past], 1)
+    return out.reshape(len(obs), -1), out[:, :-1].copy()
 
 
 def to_torch(batch: dict, device) -> dict:

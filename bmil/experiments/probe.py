@@ -12,7 +12,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from bmil.envs import env_id, observation_blocks, parse_task, task_mask
+from bmil.algos.evaluation import run_episodes
+from bmil.algos.policy import BMILPolicy
+from bmil.envs import observation_blocks, parse_task, task_mask
 
 
 def hidden_sensors(task: str) -> tuple[np.ndarray, list[str]]:
@@ -47,11 +49,8 @@ def ridge_r2(x_train, y_train, x_test, y_test, alpha: float = 1.0) -> np.ndarray
 
 def probe_run(run_dir: str | Path, episodes: int = 20, alpha: float = 1.0, deterministic: bool = False,
               seed: int = 20_000) -> dict:
-    from bmil.algos.agent import run_episodes
-    from bmil.algos.trainer import load_policy
-
-    run_dir = Path(run_dir)
-    cfg, model, rms = load_policy(run_dir / "model.pt" if run_dir.is_dir() else run_dir)
+    policy = BMILPolicy.load(run_dir)
+    cfg, model = policy.config, policy.model
     idx, names = hidden_sensors(cfg.task)
     source = "belief" if model.belief is not None else ("observation stack" if model.cfg.obs_stack > 1 else "observation")
     feats = [[] for _ in range(episodes)]
@@ -61,7 +60,7 @@ def probe_run(run_dir: str | Path, episodes: int = 20, alpha: float = 1.0, deter
         feats[i].append(f)
         targets[i].append(info["full_obs"][idx])
 
-    run_episodes(model, env_id(cfg.task), rms, cfg.rollout.obs_clip, episodes, deterministic, seed, record=record)
+    run_episodes(policy, cfg.task, episodes, deterministic, seed, record=record)
     result = {"algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "source": source, "episodes": episodes,
               "train_episodes": episodes // 2, "alpha": alpha, "hidden_sensors": len(idx)}
     if len(idx) == 0:

@@ -17,7 +17,7 @@ def init_weights(module: nn.Module) -> None:
             nn.init.orthogonal_(m.weight, gain=TANH_GAIN)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
-        elif isinstance(m, (nn.GRUCell, nn.GRU)):
+        elif isinstance(m, (nn.GRUCell, nn.GRU, nn.LSTMCell, nn.LSTM)):
             for name, p in m.named_parameters():
                 if "weight" in name:
                     nn.init.orthogonal_(p, gain=1.0)

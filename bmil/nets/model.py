@@ -7,41 +7,13 @@ baselines (GAIL, GAIL-RF, GAIL-RR, ...) are the same classes configured differen
 from __future__ import annotations
 
 import math
+import re
 
 import torch
 from torch import nn
 
+from bmil.nets.beliefs import BELIEFS, InputEncoder
 from bmil.nets.common import ActionSequenceEncoder, gaussian_log_prob, init_weights, mlp
-
-
-class Belief(nn.Module):
-    """b_t = GRU([enc(o_t), enc(a_{t-1})], b_{t-1}); a_{t-1} is detached; zeroed at episode starts."""
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, obs_enc: tuple[int, ...] = (64, 64),
-                 act_enc: int = 64):
-        super().__init__()
-        self.obs_enc = mlp(obs_dim, obs_enc)
-        self.act_enc = mlp(act_dim, (act_enc,))
-        self.cell = nn.GRUCell(obs_enc[-1] + act_enc, hidden)
-        self.hidden = hidden
-
-    def step(self, obs: torch.Tensor, prev_act: torch.Tensor, h: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
-        """One step. ``first`` (B,) is 1 where a new episode starts: belief and previous action are zeroed."""
-        keep = (1.0 - first).unsqueeze(-1)
-        x = torch.cat([self.obs_enc(obs), self.act_enc(prev_act.detach() * keep)], -1)
-        return self.cell(x, h * keep)
-
-    def unroll(self, obs, prev_act, h0, first):
-        """Run over (T, B, ...) inputs from the start state h0; returns beliefs (T, B, H).
-
-        The same function as T calls of ``step``; the encoders run once over the whole window."""
-        keep = (1.0 - first).unsqueeze(-1)
-        x = torch.cat([self.obs_enc(obs), self.act_enc(prev_act.detach() * keep)], -1)
-        out, h = [], h0
-        for t in range(obs.shape[0]):
-            h = self.cell(x[t], h * keep[t])
-            out.append(h)
-        return torch.stack(out)
 
 
 class Actor(nn.Module):
@@ -137,21 +109,21 @@ class BMILModel(nn.Module):
         self.obs_dim, self.act_dim = obs_dim, act_dim
         # input of the feed-forward parts when there is no belief (obs or a stack of obs)
         ff_dim = stack_dim or obs_dim
-        self.belief = Belief(obs_dim, act_dim, cfg.belief_dim, tuple(cfg.obs_encoder), cfg.act_encoder) if cfg.belief else None
-        bdim = cfg.belief_dim if cfg.belief else 0
-        if not (cfg.policy_reads_belief and cfg.belief) and not cfg.policy_reads_obs:
+        has_belief = cfg.belief != "none"
+        self.belief = self._make_belief(cfg, obs_dim, act_dim) if has_belief else None
+        bdim = cfg.belief_dim if has_belief else 0
+        if not (cfg.policy_reads_belief and has_belief) and not cfg.policy_reads_obs:
             raise ValueError("the policy reads nothing: enable model.policy_reads_obs or the belief")
         pol_in = (bdim if cfg.policy_reads_belief else 0) + (ff_dim if cfg.policy_reads_obs else 0)
         self.actor = Actor(pol_in, act_dim, tuple(cfg.hidden), cfg.log_std_init, cfg.mean_init_gain)
         self.critic = mlp(pol_in, tuple(cfg.hidden), 1)
         # the discriminator's own recurrent encoder (GAIL-RR), not shared with the policy
-        self.disc_belief = (Belief(obs_dim, act_dim, cfg.belief_dim, tuple(cfg.obs_encoder), cfg.act_encoder)
-                            if cfg.disc_recurrent else None)
+        self.disc_belief = self._make_belief(cfg, obs_dim, act_dim) if cfg.disc_recurrent else None
         disc_b = (bdim if cfg.disc_reads_belief else 0) + (cfg.belief_dim if cfg.disc_recurrent else 0)
         d_in = disc_b + (ff_dim if cfg.disc_reads_obs else 0)
         self.disc = Discriminator(d_in, act_dim, tuple(cfg.hidden), cfg.act_encoder)
         self.reg = None
-        if cfg.belief and cfg.reg_terms:
+        if has_belief and cfg.reg_terms:
             target_dim = cfg.obs_encoder[-1] if cfg.reg_space == "encoding" else obs_dim
             self.reg = Regularizers(bdim, obs_dim, act_dim, horizons=cfg.horizons(), target_dim=target_dim,
                                     hidden=tuple(cfg.reg_hidden), code_dim=cfg.act_encoder,
@@ -159,6 +131,27 @@ class BMILModel(nn.Module):
                                     terms=tuple(cfg.reg_terms))
         init_weights(self)
         self.actor.reset_parameters()
+        for bel in (self.belief, self.disc_belief):
+            if hasattr(bel, "reset_parameters"):
+                bel.reset_parameters()
+
+    @staticmethod
+    def _make_belief(cfg, obs_dim: int, act_dim: int) -> nn.Module:
+        if cfg.belief not in BELIEFS:
+            raise ValueError(f"unknown belief module {cfg.belief!r}; known: none, {', '.join(BELIEFS)}")
+        enc = InputEncoder(obs_dim, act_dim, tuple(cfg.obs_encoder), cfg.act_encoder)
+        return BELIEFS[cfg.belief](enc, hidden=cfg.belief_dim, window=cfg.attention_window)
+
+    @property
+    def encoder(self) -> InputEncoder | None:
+        """The input encoders the belief reads, shared with the regularizers."""
+        return self.belief.encoder if self.belief is not None else None
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Also reads weights saved before the input encoders moved into ``belief.encoder``."""
+        old = re.compile(r"^(belief|disc_belief)\.(obs|act)_enc\.")
+        fixed = {old.sub(r"\1.encoder.\2.", k): v for k, v in state_dict.items()}
+        return super().load_state_dict(fixed, strict=strict, assign=assign)
 
     # parameter groups: the discriminator has its own optimizer
     def disc_parameters(self):

@@ -1,0 +1,76 @@
+"""What a run shows while it trains: metrics.csv, TensorBoard and the progress bar."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+EVAL_FIELDS = ("eval_return_stochastic", "eval_return_deterministic")
+
+
+class RunLogger:
+    """One CSV row and one TensorBoard point per logged update.
+
+    On resume the rows logged after the checkpoint are dropped from metrics.csv (they are logged
+    again), and TensorBoard purges the events at and after the resumed step, so each step shows once."""
+
+    def __init__(self, out: Path, total: int, progress_at: int, step_at: int, show_progress: bool, resumed: bool,
+                 update_at: int):
+        self.csv_path = out / "metrics.csv"
+        self.fields = self._trim(update_at) if resumed else None
+        if not resumed and self.csv_path.exists():
+            self.csv_path.unlink()  # a fresh run (no checkpoint): rows of an earlier attempt are not this run's
+        self.writer = SummaryWriter(str(out / "tb"), purge_step=step_at if resumed else None)
+        self.bar = tqdm(total=total, initial=progress_at, unit="step", disable=not show_progress,
+                        dynamic_ncols=True, smoothing=0.05)
+
+    def _trim(self, update: int):
+        if not self.csv_path.exists():
+            return None
+        with open(self.csv_path) as f:
+            rows = list(csv.DictReader(f))
+        fields = list(rows[0].keys()) if rows else None
+        kept = [row for row in rows if int(row["update"]) <= update]
+        with open(self.csv_path, "w", newline="") as f:
+            if fields:
+                w = csv.DictWriter(f, fields)
+                w.writeheader()
+                w.writerows(kept)
+        return fields
+
+    def _widen(self, new: list) -> None:
+        with open(self.csv_path) as f:
+            rows = list(csv.DictReader(f))
+        self.fields = [k for k in self.fields if k not in EVAL_FIELDS] + new + list(EVAL_FIELDS)
+        with open(self.csv_path, "w", newline="") as f:
+            w = csv.DictWriter(f, self.fields, restval="")
+            w.writeheader()
+            w.writerows(rows)
+
+    def advance(self, n: int) -> None:
+        self.bar.update(n)
+
+    def log(self, row: dict, step: int, postfix: dict) -> None:
+        if self.fields is None:
+            self.fields = [k for k in row if k not in EVAL_FIELDS] + list(EVAL_FIELDS)
+            with open(self.csv_path, "w", newline="") as f:
+                csv.DictWriter(f, self.fields).writeheader()
+        new = [k for k in row if k not in self.fields]
+        if new:  # e.g. the replay's terms, once 32 episodes exist: widen the header, keep the rows
+            self._widen(new)
+        for k in EVAL_FIELDS:
+            row.setdefault(k, "")
+        with open(self.csv_path, "a", newline="") as f:
+            csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
+        for k, v in row.items():
+            if isinstance(v, (int, float)) and k != "update" and np.isfinite(v):
+                self.writer.add_scalar(k, v, step)
+        self.bar.set_postfix(**postfix)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.writer.close()

@@ -1,0 +1,230 @@
+"""A trained agent as an object to act with, following Stable-Baselines3's recurrent policies.
+
+    from bmil import BMILPolicy
+    policy = BMILPolicy.load("results/bmil/Hopper-P/seed0")
+    action, state = policy.predict(obs, state=None, episode_start=None, deterministic=False)
+
+The acting step (:func:`act`) and the observation normalisation (:class:`ObsNormalizer`) are the
+ones the trainer's rollout uses, so a loaded policy acts exactly as it did in training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from bmil.algos.config import TrainConfig
+from bmil.algos.normalizer import ObsNormalizer
+from bmil.algos.streams import stack_obs
+from bmil.envs import make_env
+from bmil.nets.beliefs import tree_map
+from bmil.nets.model import BMILModel
+from bmil.utils.io import atomic_write
+
+MODEL_FILE = "model.pt"
+
+
+def act(model: BMILModel, obs, prev_act, state, first, obs_in, generator=None, deterministic: bool = False):
+    """One acting step on normalized tensors: b_t from the belief, then a_t ~ pi(a | b_t, o_t).
+
+    Returns (raw action, b_t or None, new belief state). ``obs_in`` is what the feed-forward part
+    reads (o_t, or the stack of observations)."""
+    b = None
+    if model.belief is not None:
+        b, state = model.belief.step(obs, prev_act, state, first)
+    feats = model.features(b, obs_in, False)
+    return model.actor.sample(feats, deterministic=deterministic, generator=generator), b, state
+
+
+@dataclass
+class PolicyState:
+    """What a policy carries between steps, one row per environment."""
+
+    belief: object  # the belief module's state (any structure of tensors), None without a belief
+    prev_action: torch.Tensor  # a_{t-1} as the belief reads it
+    obs_stack: np.ndarray | None  # previous observations of a stacking policy (GAIL+stack)
+
+    def rows(self, idx) -> "PolicyState":
+        sel = lambda x: x[idx]
+        return PolicyState(tree_map(sel, self.belief), self.prev_action[idx],
+                           None if self.obs_stack is None else self.obs_stack[idx])
+
+
+class BMILPolicy:
+    """A trained bmil agent (BMIL or any preset): normalisation, belief, actor.
+
+    ``predict`` takes one observation or a batch (n, obs_dim) of the task's (partial) view and
+    returns actions clipped to the action space, as SB3's ``predict``; ``state`` is whatever the
+    policy carries (pass back what it returned), ``episode_start`` marks rows that begin a new
+    episode (all rows when ``state`` is None)."""
+
+    def __init__(self, model: BMILModel, normalizer: ObsNormalizer, config: TrainConfig,
+                 observation_space: gym.spaces.Box, action_space: gym.spaces.Box, seed: int = 0):
+        self.model = model.eval()
+        self.normalizer = normalizer
+        self.config = config
+        self.observation_space, self.action_space = observation_space, action_space
+        self.device = next(model.parameters()).device
+        self.generator = torch.Generator().manual_seed(seed)
+        self._low = torch.as_tensor(action_space.low, device=self.device)
+        self._high = torch.as_tensor(action_space.high, device=self.device)
+
+    # ---------------------------------------------------------------- construction
+    @property
+    def task(self) -> str:
+        return self.config.task
+
+    @classmethod
+    def from_trainer_parts(cls, model, normalizer, config, observation_space, action_space, seed: int = 0):
+        return cls(model, normalizer, config, observation_space, action_space, seed)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu", seed: int = 0) -> "BMILPolicy":
+        """A finished run folder (its model.pt) or a model.pt file."""
+        path = Path(path)
+        file = path / MODEL_FILE if path.is_dir() else path
+        what = ("a finished bmil run folder (with model.pt, written when training ends) "
+                "or a model.pt file")
+        if path.is_dir() and not file.exists():
+            has_ckpt = (path / "checkpoint.pt").exists()
+            raise FileNotFoundError(f"{path} holds no model.pt: "
+                                    + ("the run has not finished (it has a checkpoint.pt; resume it with "
+                                       "`bmil train ... --resume`)" if has_ckpt else f"expected {what}"))
+        if not file.exists():
+            raise FileNotFoundError(f"no such file: {file} (expected {what})")
+        try:
+            s = torch.load(file, map_location=device, weights_only=False)
+        except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
+            raise ValueError(f"{file} is not a bmil policy file ({type(e).__name__}); expected {what}") from None
+        if not isinstance(s, dict) or "model" not in s or "obs_dim" not in s:
+            kind = "a training checkpoint" if isinstance(s, dict) and "model_opt" in s else "not a bmil policy"
+            raise ValueError(f"{file} is {kind}; expected {what}")
+        cfg = TrainConfig.from_dict(s["config"])
+        st = s.get("stack", 1)
+        model = BMILModel(cfg.model, s["obs_dim"], s["act_dim"], stack_dim=s["obs_dim"] * st if st > 1 else None)
+        model.load_state_dict(s["model"])
+        norm = ObsNormalizer(s["obs_dim"], cfg.rollout.obs_clip)
+        norm.load(s["obs_rms"])
+        if "action_space" in s:
+            obs_space, act_space = s["observation_space"], s["action_space"]
+        else:  # files from before the spaces were saved: the task's own
+            env = make_env(cfg.task)
+            obs_space, act_space = env.observation_space, env.action_space
+            env.close()
+        return cls(model.to(device), norm, cfg, obs_space, act_space, seed)
+
+    def save(self, path: str | Path) -> Path:
+        """Weights, normalisation, config and spaces: what ``load`` needs (no optimizer, no replay)."""
+        path = Path(path)
+        file = path / MODEL_FILE if path.suffix != ".pt" else path
+        m = self.model
+        state = {"config": self.config.to_dict(), "model": m.state_dict(), "obs_dim": m.obs_dim, "act_dim": m.act_dim,
+                 "stack": m.cfg.obs_stack, "obs_rms": self.normalizer.state(),
+                 "observation_space": self.observation_space, "action_space": self.action_space}
+        atomic_write(file, lambda p: torch.save(state, p))
+        return file
+
+    def seed(self, seed: int) -> None:
+        """Reseed the action noise (stochastic predictions)."""
+        self.generator.manual_seed(seed)
+
+    # ---------------------------------------------------------------- acting
+    def initial_state(self, n: int) -> PolicyState:
+        m = self.model
+        belief = m.belief.initial_state(n, self.device) if m.belief is not None else None
+        size = m.cfg.obs_stack
+        stack = np.zeros((n, size - 1, m.obs_dim), np.float32) if size > 1 else None
+        return PolicyState(belief, torch.zeros(n, m.act_dim, device=self.device), stack)
+
+    @torch.no_grad()
+    def step(self, obs: np.ndarray, state: PolicyState, episode_start: np.ndarray, deterministic: bool = False):
+        """(clipped actions, new state, the features a probe reads: b_t, or the feed-forward input)."""
+        m = self.model
+        on = self.normalizer(np.asarray(obs, np.float32))
+        first = np.asarray(episode_start, np.float32)
+        stack = state.obs_stack
+        on_in = on
+        if stack is not None:
+            on_in, stack = stack_obs(stack, on, first)
+        first_t = torch.as_tensor(first, device=self.device)
+        a, b, belief = act(m, torch.as_tensor(on, device=self.device), state.prev_action, state.belief, first_t,
+                           torch.as_tensor(on_in, device=self.device), self.generator, deterministic)
+        clipped = torch.clamp(a, self._low, self._high)
+        # the belief reads the previous action as in training (clipped unless model.clip_actions is off)
+        prev = clipped if m.cfg.clip_actions else a
+        feats = b if b is not None else torch.as_tensor(on_in)
+        return clipped.cpu().numpy(), PolicyState(belief, prev, stack), feats.cpu().numpy()
+
+    def predict(self, observation, state: PolicyState | None = None, episode_start=None, deterministic: bool = False):
+        """SB3's convention: (actions, state). One observation (obs_dim,) or a batch (n, obs_dim)."""
+        obs = np.asarray(observation, np.float32)
+        single = obs.ndim == 1
+        if obs.ndim not in (1, 2) or obs.shape[-1] != self.model.obs_dim:
+            raise ValueError(f"observation of shape {obs.shape}: this policy reads ({self.model.obs_dim},) "
+                             f"or (n, {self.model.obs_dim}) for task {self.task}")
+        obs = obs[None] if single else obs
+        n = len(obs)
+        if state is None:
+            state, episode_start = self.initial_state(n), np.ones(n, np.float32)
+        elif episode_start is None:
+            episode_start = np.zeros(n, np.float32)
+        episode_start = np.broadcast_to(np.asarray(episode_start, np.float32).reshape(-1), (n,))
+        actions, state, _ = self.step(obs, state, episode_start, deterministic)
+        return (actions[0] if single else actions), state
+
+    # ---------------------------------------------------------------- export
+    def export(self, path: str | Path) -> Path:
+        """The deterministic acting network as TorchScript: raw observation, previous action, the
+        belief state's tensors and the episode-start flags in; action and new state out. The
+        normalisation is inside. See :class:`ActingNetwork` for the call signature."""
+        net = ActingNetwork(self)
+        n = 2
+        st = self.initial_state(n)
+        example = (torch.zeros(n, self.model.obs_dim), st.prev_action.cpu(), *net.flat(st.belief), torch.ones(n))
+        traced = torch.jit.trace(net.cpu(), example, check_trace=False)
+        path = Path(path)
+        atomic_write(path, lambda p: traced.save(str(p)))
+        return path
+
+
+class ActingNetwork(nn.Module):
+    """forward(obs, prev_action, *state_tensors, first) -> (action, *new_state_tensors): the
+    deterministic policy (mean action clipped to the action space), normalisation included.
+    ``state_tensors`` are the leaves of the belief state in a fixed order (a GRU: h; an LSTM: h, c)."""
+
+    def __init__(self, policy: BMILPolicy):
+        super().__init__()
+        if policy.model.cfg.obs_stack > 1:
+            raise ValueError("export supports belief and plain feed-forward policies, not observation stacks")
+        self.model = policy.model
+        rms = policy.normalizer.rms
+        self.register_buffer("mean", torch.as_tensor(rms.mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(np.sqrt(rms.var + 1e-8), dtype=torch.float32))
+        self.clip = float(policy.normalizer.clip)
+        self.register_buffer("low", policy._low.float().cpu())
+        self.register_buffer("high", policy._high.float().cpu())
+        self._template = policy.initial_state(1).belief
+
+    def flat(self, state) -> list:
+        out = []
+        tree_map(out.append, state)
+        return out
+
+    def _unflat(self, leaves):
+        it = iter(leaves)
+        return tree_map(lambda _: next(it), self._template)
+
+    def forward(self, obs, prev_action, *rest):
+        *leaves, first = rest
+        on = torch.clamp((obs - self.mean) / self.std, -self.clip, self.clip)
+        state = self._unflat(leaves) if self.model.belief is not None else None
+        a, _, state = act(self.model, on, prev_action, state, first, on, deterministic=True)
+        return (torch.clamp(a, self.low, self.high), *self.flat(state))
+
+
+__all__ = ["BMILPolicy", "PolicyState", "ActingNetwork", "act"]
