@@ -62,7 +62,7 @@ def test_cli_names():
     assert make_env("Hopper-P").observation_space.shape == (5,)
     assert make_env("Hopper").observation_space.shape == (11,)
     spec, view = parse_task("bmil/Walker2d-V-v5")
-    assert spec.name == "Walker2d" and view == "V"
+    assert spec.name == "Walker2d" and str(view) == "V"
 
 
 def test_unknown_task_lists_known_ones():

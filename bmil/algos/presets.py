@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import Callable
 
 from bmil.algos.config import TrainConfig
+from bmil.envs import check_task, parse_task
 
 PRESETS: dict[str, tuple[str, Callable[[TrainConfig], None]]] = {}
 
@@ -86,8 +88,6 @@ def _gail_stack(cfg):
 
 @preset("gail-mdp", "GAIL on the full observation (the paper's sanity check); the task's view is dropped")
 def _gail_mdp(cfg):
-    from bmil.envs import parse_task
-
     _gail(cfg)
     cfg.task = parse_task(cfg.task)[0].name
 
@@ -124,11 +124,10 @@ def _bc_rnn(cfg):
 def make_config(algo: str, task: str, seed: int = 0, **run) -> TrainConfig:
     if algo not in PRESETS:
         raise ValueError(f"unknown algorithm {algo!r}; known: {', '.join(PRESETS)}")
+    spec = check_task(task)  # any task name; a bad one fails here, before any work
     cfg = TrainConfig(algo=algo, task=task, seed=seed)
-    from bmil.envs import parse_task
-
-    if parse_task(task)[0].name == "Ant":
-        cfg.model.log_std_init = -1.0  # as the original implementation did for Ant
+    # the task's own agent settings (Ant's log_std_init), before the preset's algorithm fields
+    override(cfg, [f"{k}={json.dumps(v)}" for k, v in spec.agent_defaults.items()])
     PRESETS[algo][1](cfg)
     for k, v in run.items():
         if v is not None:

@@ -1,36 +1,15 @@
-"""Partially observed MuJoCo tasks: ``gymnasium.make("bmil/Hopper-P-v5")`` after ``import bmil``."""
+"""Tasks: ``bmil.envs.make_env("Hopper-P")``, ``make_env("Swimmer-v5[qpos]")``, or
+``gymnasium.make("bmil/Hopper-P-v5")`` after ``import bmil``. See :mod:`bmil.envs.tasks`."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 
-from bmil.envs.tasks import PAPER_TASKS, TASKS, VIEWS, TaskSpec, env_id, observation_blocks, parse_task
+from bmil.envs.make import make_env, make_partial
+from bmil.envs.tasks import (ENVPOOL_TASKS, PAPER_TASKS, TASKS, VIEWS, ObservationInfo, TaskSpec, View, check_task,
+                             env_id, observation_blocks, observation_info, parse_task, parse_view, task_mask)
+from bmil.envs.vector import BACKENDS, make_vector_env
 from bmil.envs.wrappers import PartialObservation
-
-
-def make_partial(base_id: str, view: str, **kwargs) -> gym.Env:
-    """Entry point of the registered bmil/<Name>-<view>-v5 tasks."""
-    return PartialObservation(gym.make(base_id, **kwargs), view=view)
-
-
-def make_env(task: str, **kwargs) -> gym.Env:
-    """Make a task from its CLI name ('Hopper-P', 'Hopper-V' or 'Hopper' for the full observation)."""
-    return gym.make(env_id(task), **kwargs)
-
-
-def task_mask(task: str):
-    """Indices of the full v5 observation kept by a task's view (None for the full task)."""
-    spec, view = parse_task(task)
-    if view is None:
-        return None
-    env = gym.make(spec.env_id)
-    try:
-        from bmil.envs.tasks import indices_for, view_blocks
-
-        blocks = observation_blocks(env)
-        return indices_for(blocks, view_blocks(blocks, view))
-    finally:
-        env.close()
 
 
 def register_all() -> None:
@@ -47,5 +26,6 @@ def register_all() -> None:
             )
 
 
-__all__ = ["PAPER_TASKS", "TASKS", "VIEWS", "TaskSpec", "PartialObservation", "make_env", "make_partial",
-           "parse_task", "env_id", "task_mask", "observation_blocks", "register_all"]
+__all__ = ["BACKENDS", "ENVPOOL_TASKS", "PAPER_TASKS", "TASKS", "VIEWS", "ObservationInfo", "TaskSpec", "View",
+           "PartialObservation", "check_task", "env_id", "make_env", "make_partial", "make_vector_env",
+           "observation_blocks", "observation_info", "parse_task", "parse_view", "register_all", "task_mask"]

@@ -7,49 +7,49 @@ already the first one of the new episode.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
-import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from bmil.envs.tasks import env_id, parse_task
+from bmil.envs.make import make_env
+from bmil.envs.tasks import ENVPOOL_TASKS, parse_task, task_mask
 
-# EnvPool tasks whose v5 dynamics and observations match Gymnasium's to rounding
-# (tests/test_envs.py checks it); its Ant-v5 diverges within a few steps and its Humanoid-v5
-# differs in contact forces, so those two stay on Gymnasium.
-ENVPOOL_TASKS = ("Hopper", "HalfCheetah", "Walker2d", "InvertedDoublePendulum", "InvertedPendulum")
-BACKENDS = ("gymnasium", "envpool")
+# "auto": EnvPool where the task's spec says its EnvPool version matches Gymnasium's (its Ant-v5
+# diverges within a few steps, its Humanoid-v5 differs in contact forces) and envpool is installed.
+BACKENDS = ("gymnasium", "envpool", "auto")
 
 
 def make_vector_env(task: str, num_envs: int, seed: int, backend: str = "gymnasium"):
-    if backend == "gymnasium":
-        from gymnasium.vector import AutoresetMode, SyncVectorEnv
-
-        envs = SyncVectorEnv([lambda: gym.make(env_id(task)) for _ in range(num_envs)],
-                             autoreset_mode=AutoresetMode.SAME_STEP)
-        envs.bmil_seed = seed
-        return envs
+    """``num_envs`` environments of any task name; ``seed`` seeds the batch (see the trainer)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown environment backend {backend!r}; known: {', '.join(BACKENDS)}")
+    spec, _ = parse_task(task)
+    if backend == "auto":
+        backend = "envpool" if spec.envpool and importlib.util.find_spec("envpool") is not None else "gymnasium"
     if backend == "envpool":
         return EnvpoolVec(task, num_envs, seed)
-    raise ValueError(f"unknown environment backend {backend!r}; known: {', '.join(BACKENDS)}")
+    envs = SyncVectorEnv([lambda: make_env(task) for _ in range(num_envs)], autoreset_mode=AutoresetMode.SAME_STEP)
+    envs.bmil_seed = seed
+    return envs
 
 
 class EnvpoolVec:
     """The subset of the SyncVectorEnv interface the trainer uses, on top of envpool."""
 
     def __init__(self, task: str, num_envs: int, seed: int, num_threads: int | None = None):
+        spec, _ = parse_task(task)
+        if not spec.envpool:
+            raise ValueError(f"the envpool backend is not available for {spec.name}: bmil uses EnvPool only where "
+                             f"its version of the task matches Gymnasium's (tests/test_envs.py checks it): "
+                             f"{', '.join(ENVPOOL_TASKS)} (with any view); use rollout.env_backend=gymnasium "
+                             f"(or auto)")
         try:
-            import envpool
+            import envpool  # optional: the [fast] extra
         except ImportError as e:
             raise ImportError("the envpool backend needs `pip install envpool` (the [fast] extra)") from e
-        spec, view = parse_task(task)
-        if spec.name not in ENVPOOL_TASKS:
-            raise ValueError(f"the envpool backend is not available for {spec.name}: its EnvPool version does not "
-                             f"match Gymnasium's {spec.env_id}; use rollout.env_backend=gymnasium "
-                             f"(envpool works for {', '.join(ENVPOOL_TASKS)})")
-        from bmil.envs import task_mask
-
-        ref = gym.make(env_id(task))
+        ref = make_env(task)
         self.single_observation_space = ref.observation_space
         self.single_action_space = ref.action_space
         ref.close()
