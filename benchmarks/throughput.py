@@ -35,7 +35,7 @@ def demos_for(task: str, tmp: Path) -> str | None:
     from bmil.envs import parse_task
 
     try:
-        load_demos(task, regenerate=False)
+        load_demos(task)
         return None
     except FileNotFoundError:
         pass
@@ -46,7 +46,7 @@ def demos_for(task: str, tmp: Path) -> str | None:
         def __init__(self):
             self.rng = np.random.default_rng(0)
 
-        def predict(self, obs, deterministic=True):
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
             return self.rng.uniform(env.action_space.low, env.action_space.high, (len(obs),) + env.action_space.shape), None
 
     arrays = rollout_episodes(Random(), spec.env_id, 50, 0)

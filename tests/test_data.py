@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -117,7 +118,7 @@ def test_missing_file_says_how_to_make_it(tmp_path, monkeypatch):
 
 
 def test_recording_is_deterministic(tmp_path):
-    from bmil.data.record import record_demos
+    from bmil.policies import record_demos
 
     a = load_file(record_demos(TASK, episodes=3, seed=5, out=tmp_path / "a.npz"))
     b = load_file(record_demos(TASK, episodes=3, seed=5, out=tmp_path / "b.npz"))
@@ -126,7 +127,7 @@ def test_recording_is_deterministic(tmp_path):
 
 
 def test_stochastic_recording_samples_the_expert_and_is_seeded(tmp_path):
-    from bmil.data.record import record_demos
+    from bmil.policies import record_demos
 
     det = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "d.npz"))
     a = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "a.npz", stochastic=True))
@@ -156,6 +157,7 @@ def test_missing_dataset_is_regenerated_from_the_shipped_expert(tmp_path, monkey
     by another expert is replaced, not trusted."""
     from bmil.data.dataset import cache_dir
     from bmil.envs import parse_task
+    from bmil.experts.demos import load_or_record_demos
     from bmil.experts.train import expert_fingerprint
 
     shipped = load_file(shipped_path(TASK))
@@ -163,10 +165,16 @@ def test_missing_dataset_is_regenerated_from_the_shipped_expert(tmp_path, monkey
     cached = cache_dir() / "demos" / f"{TASK}.npz"
     shipped.metadata = dict(shipped.metadata, expert_sha256="0123456789abcdef")
     shipped.save(cached)
-    d = load_demos(TASK)
+    d = load_or_record_demos(TASK)
     assert "came from another expert (0123456789abcdef" in capsys.readouterr().out
     assert d.num_episodes == 50 and d.metadata["expert_sha256"] == expert_fingerprint(TASK)
-    np.testing.assert_array_equal(d.observations, shipped.observations)
+    # the shipped files were recorded before a fix and hold each episode's last observation in
+    # place of its first: compare the rest, and the first with the reset observation
+    first = d._obs_starts()
+    rest = np.setdiff1d(np.arange(len(d.observations)), first)
+    np.testing.assert_array_equal(d.observations[rest], shipped.observations[rest])
+    env = gym.make(f"{TASK}-v5")
+    np.testing.assert_array_equal(d.observations[first[3]], env.reset(seed=int(d.episode_seeds[3]))[0].astype(np.float32))
     np.testing.assert_array_equal(d.actions, shipped.actions)
-    load_demos(TASK)  # now current: read, not recorded again
+    load_or_record_demos(TASK)  # now current: read, not recorded again
     assert "regenerating" not in capsys.readouterr().out

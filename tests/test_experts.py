@@ -40,7 +40,7 @@ def test_expert_train_checkpoints_and_resumes(tmp_path):
 class _StillPolicy:
     """Pushes nothing: the pole falls within a few dozen steps."""
 
-    def predict(self, obs, deterministic=True):
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
         return np.zeros((len(obs), 1) if np.ndim(obs) > 1 else 1, dtype=np.float32), None
 
 
@@ -55,19 +55,19 @@ def test_stop_checks_need_the_table_and_the_demonstration_seeds():
 
 def test_stop_checks_reject_a_policy_good_only_on_the_table_seeds(monkeypatch):
     """The expert on the table's seeds, standing still in the recorder's rollout of the demonstrations."""
-    import bmil.data.record as R
+    import bmil.experts.train as T
 
     cfg = default_config("InvertedPendulum", demo_episodes=3)
     expert, _ = load_expert("InvertedPendulum")
-    real = R.rollout_episodes
-    monkeypatch.setattr(R, "rollout_episodes", lambda policy, *a, **kw: real(_StillPolicy(), *a, **kw))
+    real = T.rollout_episodes
+    monkeypatch.setattr(T, "rollout_episodes", lambda policy, *a, **kw: real(_StillPolicy(), *a, **kw))
     ok, report = stop_checks(expert, cfg, 1000.0)
     assert not ok and "table seeds 1000" in report and "demonstration seeds" in report
 
 
 def test_experts_train_on_the_full_observation():
-    with pytest.raises(ValueError, match="full observation"):
-        default_config("Hopper-P")
+    assert default_config("Hopper-P").task == "Hopper"
+    assert default_config("Swimmer-v5[qpos]").task == "Swimmer-v5"
 
 
 def test_shipped_expert_eval_matches_table():
@@ -90,7 +90,7 @@ def test_expert_eval_of_a_run_policy(tmp_path):
     res = json.loads(out[out.index("{"):])
     assert rc == 0 and res["return_mean"] == 1000.0 and res["committed_return_mean"] is None
     rc, _, err = ev("--policy", str(tmp_path / "nope.pt"))
-    assert rc != 0 and "no policy file at" in err
+    assert rc != 0 and "no policy at" in err
 
 
 def test_committed_expert_table_is_current():

@@ -40,17 +40,23 @@ class DatasetError(ValueError):
 
 
 def shipped_path(task: str) -> Path:
-    return ASSETS / "demos" / f"{parse_task(task)[0].name}.npz"
+    """Where a suite task's dataset ships inside the package (for other tasks, a file that never exists)."""
+    return ASSETS / "demos" / f"{parse_task(task)[0].file_name}.npz"
 
 
 def cache_dir() -> Path:
     return Path(os.environ.get("BMIL_CACHE", Path.home() / ".cache" / "bmil"))
 
 
+def cache_path(task: str) -> Path:
+    """Where a task's dataset is recorded by default: the local cache, one file per base task."""
+    return cache_dir() / "demos" / f"{parse_task(task)[0].file_name}.npz"
+
+
 def demos_path(task: str) -> Path:
     """Where a task's dataset is read from: the shipped file, else the local cache."""
     p = shipped_path(task)
-    return p if p.exists() else cache_dir() / "demos" / p.name
+    return p if p.exists() else cache_path(task)
 
 
 @dataclass
@@ -124,11 +130,11 @@ class Demonstrations:
         """Summary; ``obs_dim`` is the agent's view (the -P view when ``task`` names no view)."""
         task = task or self.metadata["task"]
         spec, view = parse_task(task)
-        mask = task_mask(f"{spec.name}-P" if view is None else task)
+        mask = task_mask(f"{spec.name}-P" if view is None and spec.suite else task)
         return {
             "task": task, "episodes": self.num_episodes, "steps": self.num_steps,
             "return_mean": float(self.episode_returns.mean()), "return_std": float(self.episode_returns.std()),
-            "obs_dim": int(len(mask)),
+            "obs_dim": int(len(mask)) if mask is not None else self.full_obs_dim,
             "full_obs_dim": self.full_obs_dim, "act_dim": int(self.actions.shape[1]),
             "expert_return": self.metadata.get("expert_return"), "format_version": self.metadata.get("format_version"),
             "commit": self.metadata.get("commit"),
@@ -209,46 +215,36 @@ def load_file(path: str | Path) -> Demonstrations:
     return d
 
 
-def load_demos(task: str, path: str | Path | None = None, regenerate: bool = True) -> Demonstrations:
-    """Load a task's demonstrations: an explicit path, the shipped file, or the cache.
-
-    When no dataset exists but an expert is shipped, the dataset is regenerated
-    deterministically from it (50 seeded episodes) and cached.
-    """
+def record_command(task: str, out: str | Path | None = None) -> str:
+    """The command that records a task's dataset (from the shipped expert, or one to train first)."""
     spec, _ = parse_task(task)
-    d = None  # set below when a cache check has read the file already
-    if path is not None:
-        p = Path(path)
-        if not p.exists():
-            raise FileNotFoundError(f"no dataset at {p}; record one with `bmil demos record {spec.name} --episodes 50 --out {p}`")
-    else:
-        p = demos_path(task)
-        from bmil.experts.train import expert_fingerprint
+    to = f" --out {out}" if out is not None else ""
+    if spec.suite:
+        return (f"`bmil demos record {spec.name} --episodes 50{to}` (from the shipped expert; or train your own "
+                f"with `bmil expert train {spec.name} --out DIR` and add `--policy DIR`)")
+    return (f"`bmil demos record {spec.name} --policy DIR --episodes 50{to}`, with DIR an expert trained by "
+            f"`bmil expert train {spec.name} --out DIR` (or any SB3 .zip or trained bmil run)")
 
-        expert = expert_fingerprint(spec.name)
-        why = None
-        if not p.exists():
-            why = f"no cached demonstrations for {spec.name}"
-        elif p != shipped_path(task) and regenerate and expert is not None:
-            # a cache made by an earlier expert (an older bmil) must not pass for this one's
-            d = load_file(p)
-            made_by = d.metadata.get("expert_sha256")
-            if made_by != expert:
-                why, d = f"cached demonstrations for {spec.name} came from another expert ({made_by}, shipped: {expert})", None
-        if why is not None:
-            if regenerate and expert is not None:
-                from bmil.data.record import record_demos
 
-                print(f"{why}: regenerating them from the shipped expert into {p}")
-                record_demos(spec.name, episodes=50, seed=0, out=p)
-            else:
-                raise FileNotFoundError(
-                    f"no demonstrations for {spec.name} at {p}; record them with "
-                    f"`bmil demos record {spec.name} --episodes 50` (needs a trained expert: "
-                    f"`bmil expert train {spec.name}`)")
-    if d is None:
-        d = load_file(p)
+def check_dataset(d: Demonstrations, task: str, source: str | Path) -> Demonstrations:
+    """A loaded dataset, checked to be of ``task``'s base task (name and observation size)."""
+    spec, _ = parse_task(task)
     if d.metadata.get("task") != spec.name:
-        raise DatasetError(f"{p}: dataset is for task {d.metadata.get('task')!r}, not {spec.name!r}")
+        raise DatasetError(f"{source}: dataset is for task {d.metadata.get('task')!r}, not {spec.name!r}")
     check_obs_dim(d, task)
     return d
+
+
+def load_demos(task: str, path: str | Path | None = None) -> Demonstrations:
+    """Load a task's demonstrations (any task form; a view is cut later by ``view``): from
+    ``path``, else the shipped file, else the cache.
+
+    Only loads: a missing dataset raises FileNotFoundError with the command that records it.
+    ``bmil.experts.demos.load_or_record_demos`` records it from the shipped expert first.
+    """
+    spec, _ = parse_task(task)
+    p = Path(path) if path is not None else demos_path(task)
+    if not p.exists():
+        where = f"no dataset at {p}" if path is not None else f"no demonstrations for {spec.name} at {p}"
+        raise FileNotFoundError(f"{where}; record them with {record_command(task, path)}")
+    return check_dataset(load_file(p), task, p)

@@ -1,33 +1,69 @@
-"""Roll a shipped expert out on the full observation and write a seeded dataset."""
+"""Roll any policy out on a task and record a seeded dataset of the full observation.
+
+The policy follows Stable-Baselines3's ``predict(obs, state=None, episode_start=None,
+deterministic=False) -> (actions, state)``: feed-forward SB3 policies ignore ``state`` and
+``episode_start``, recurrent ones carry their state in it. A policy that acts on a view of a
+task (a trained bmil agent on ``Hopper-P``) reads that view; the dataset stores the base
+task's full observation, from which every view can be cut at load time.
+"""
 
 from __future__ import annotations
 
 import time
-from pathlib import Path
+from dataclasses import dataclass, field
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
+import torch
 
-from bmil.data.dataset import FORMAT_VERSION, Demonstrations, demos_path, shipped_path, validate
-from bmil.envs import parse_task
+from bmil.data.dataset import FORMAT_VERSION, Demonstrations, validate
+from bmil.envs import make_env, parse_task, task_mask
 from bmil.utils.io import git_commit
 
 
-def rollout_episodes(policy, env_id: str, episodes: int, seed: int, deterministic: bool = True):
-    """Run `episodes` seeded episodes side by side (one batched forward pass per step)."""
-    envs = [gym.make(env_id) for _ in range(episodes)]
-    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
-    ep_obs = [[o] for o in obs]
+@dataclass
+class LoadedPolicy:
+    """A policy with SB3's ``predict``, the task whose observations it reads (a view, or the
+    full observation), and what a dataset records about it (``expert_return``, ``expert_algo``,
+    ``expert_sha256``, ``policy``: where it came from)."""
+
+    policy: Any
+    task: str
+    metadata: dict = field(default_factory=dict)
+
+
+def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic: bool = True) -> dict:
+    """Run ``episodes`` episodes of ``task`` side by side, episode i reset with seed + i.
+
+    One batched ``predict`` per step. A feed-forward policy (its ``predict`` returns no state)
+    gets the rows of the running episodes only; a recurrent one gets every row at every step,
+    so that its state keeps one row per episode (the actions of finished episodes are dropped).
+    """
+    envs = [make_env(task) for _ in range(episodes)]
+    viewed = task_mask(task) is not None
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    first = [e.reset(seed=seed + i) for i, e in enumerate(envs)]
+    obs = np.stack([o for o, _ in first])
+    ep_obs = [[info["full_obs"] if viewed else o] for o, info in first]
     ep_act, ep_rew, ep_term, ep_trunc = ([[] for _ in envs] for _ in range(4))
+    starts = np.ones(episodes, bool)
+    state, recurrent = None, None
     active = list(range(episodes))
     while active:
-        acts, _ = policy.predict(obs[active], deterministic=deterministic)
+        batch = active if recurrent is False else list(range(episodes))
+        acts, state = policy.predict(obs[batch], state=state, episode_start=starts[batch],
+                                     deterministic=deterministic)
+        if recurrent is None:
+            recurrent = state is not None
+        row = {i: k for k, i in enumerate(batch)}
+        starts[:] = False
         still = []
-        for j, i in enumerate(active):
-            o, r, term, trunc, _ = envs[i].step(acts[j])
+        for i in active:
+            a = np.clip(acts[row[i]], low, high)  # what the environment applies (SB3 already clips)
+            o, r, term, trunc, info = envs[i].step(a)
             obs[i] = o
-            ep_obs[i].append(o)
-            ep_act[i].append(acts[j])
+            ep_obs[i].append(info["full_obs"] if viewed else o)
+            ep_act[i].append(a)
             ep_rew[i].append(r)
             ep_term[i].append(term)
             ep_trunc[i].append(trunc)
@@ -44,35 +80,21 @@ def rollout_episodes(policy, env_id: str, episodes: int, seed: int, deterministi
                 episode_seeds=np.arange(seed, seed + episodes, dtype=np.int64))
 
 
-def record_demos(task: str, episodes: int = 50, seed: int = 0, out: str | Path | None = None,
-                 ship: bool = False, stochastic: bool = False) -> Path:
-    """Record ``episodes`` expert episodes, episode i reset with seed + i.
+def record(source: LoadedPolicy, episodes: int = 50, seed: int = 0, deterministic: bool = True) -> Demonstrations:
+    """Record ``episodes`` episodes of a policy, episode i reset with seed + i.
 
-    By default the expert acts deterministically (its mean action). ``stochastic`` samples from
-    the expert's policy instead (torch seeded with ``seed``), which gives demonstrations whose
-    action sequences carry the expert's own noise.
+    ``deterministic`` takes the policy's mean action; otherwise its actions are sampled, with
+    torch seeded by ``seed`` (SB3 policies sample from torch's global generator), so that the
+    action sequences carry the policy's own noise and a second recording is the same.
     """
-    import torch
-
-    from bmil.experts.train import expert_fingerprint, load_expert
-
-    spec, _ = parse_task(task)
-    policy, info = load_expert(spec.name)
-    t0 = time.time()
+    spec, _ = parse_task(source.task)
     torch.manual_seed(seed)
-    arrays = rollout_episodes(policy, spec.env_id, episodes, seed, deterministic=not stochastic)
+    arrays = rollout_episodes(source.policy, source.task, episodes, seed, deterministic=deterministic)
     meta = {
-        "task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION,
-        "expert_return": info.get("return_mean"), "expert_algo": info.get("algo"),
-        "expert_sha256": expert_fingerprint(spec.name),
-        "seed": seed, "episodes": episodes, "deterministic_policy": not stochastic, "commit": git_commit(),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION, **source.metadata,
+        "policy_task": source.task, "seed": seed, "episodes": episodes, "deterministic_policy": deterministic,
+        "commit": git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     d = Demonstrations(metadata=meta, **arrays)
     validate(d, "recorded data")
-    path = Path(out) if out is not None else (shipped_path(spec.name) if ship else demos_path(spec.name))
-    d.save(path)
-    kind = "stochastic" if stochastic else "deterministic"
-    print(f"recorded {episodes} {kind} episodes of {spec.name} (return {d.episode_returns.mean():.1f} +- "
-          f"{d.episode_returns.std():.1f}) in {time.time() - t0:.0f} s -> {path}")
-    return path
+    return d

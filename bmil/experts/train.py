@@ -1,4 +1,4 @@
-"""Train an expert on the *full* observation of a v5 task, resumably.
+"""Train an expert on the *full* observation of any task, resumably.
 
 The algorithm is an off-policy actor-critic from Stable-Baselines3 / sb3-contrib: SAC by
 default, TQC for Walker2d. Off-policy because on this 2-core CPU sample efficiency matters
@@ -6,6 +6,10 @@ more than wall-clock speed per step (PPO stalled at "stand still" on Hopper); SA
 TQC elsewhere because its updates are cheaper (with one other job beside each, SAC ran at
 ~60 steps/s on Ant and TQC at 32-41 on Walker2d) and an Ant TQC run had not learned to walk
 after 190k steps (evaluations 50-480).
+
+Any task trains: a suite task stops early once its expert level is reached (its spec's
+``expert_target``); another task trains for its whole budget and keeps its best policy unless a
+``target`` is given.
 
 Checkpoints hold the model (with optimizers), the replay buffer and the counters. Each
 is written into a fresh folder which is then published by atomically rewriting the
@@ -15,6 +19,7 @@ is written into a fresh folder which is then published by atomically rewriting t
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
 import shutil
 import time
@@ -24,9 +29,22 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from bmil.envs import parse_task
+from bmil.data.record import LoadedPolicy, rollout_episodes
+from bmil.envs import check_task, make_env, parse_task
 from bmil.utils.io import ASSETS, atomic_write, git_commit, read_json, write_json
+
+# Stable-Baselines3 / sb3-contrib algorithms by name (RL Zoo's names), imported when used.
+# Experts train with TRAINABLE ones; any of them can be loaded to roll a policy out.
+ALGORITHMS = {
+    "sac": ("stable_baselines3", "SAC"), "td3": ("stable_baselines3", "TD3"), "ddpg": ("stable_baselines3", "DDPG"),
+    "ppo": ("stable_baselines3", "PPO"), "a2c": ("stable_baselines3", "A2C"), "tqc": ("sb3_contrib", "TQC"),
+    "trpo": ("sb3_contrib", "TRPO"), "ars": ("sb3_contrib", "ARS"), "crossq": ("sb3_contrib", "CrossQ"),
+    "ppo_lstm": ("sb3_contrib", "RecurrentPPO"),
+}
+TRAINABLE = ("sac", "tqc")
+SHIPPED = "shipped expert"  # the ``policy`` a dataset recorded from a task's shipped expert names
 
 
 @dataclass
@@ -53,28 +71,24 @@ class ExpertConfig:
     # at least the target: a Walker2d policy at 4632 on the table's 20 seeds fell in 3 of those
     # 50 (demonstrations 4436). 0 skips this check.
     demo_episodes: int = 50
+    # the expert level that enables the stop rule above; None trains for `timesteps` and keeps the
+    # best policy. default_config fills in the task's (its spec's expert_target)
+    target: float | None = None
 
     def stop_at(self, target: float) -> float:
         return self.stop_return if self.stop_return is not None else target * (1 + self.stop_margin)
 
 
-# Per-task settings that differ from the defaults. The pendulums learn in a few thousand steps.
-DEFAULTS = {
-    "Walker2d": dict(algo="tqc"),
-    "InvertedPendulum": dict(timesteps=30_000, learning_starts=1_000, eval_every=2_000,
-                             stop_return=1000.0),
-    "InvertedDoublePendulum": dict(timesteps=100_000, learning_starts=1_000, eval_every=5_000,
-                                   stop_return=9340.0),
-}
-
-
 def default_config(task: str, **overrides) -> ExpertConfig:
-    spec, view = parse_task(task)
-    if view is not None:
-        raise ValueError(f"experts train on the full observation: use {spec.name!r}, not {task!r}")
-    kw = dict(DEFAULTS.get(spec.name, {}))
+    """The expert config of a task's base task (experts see the full observation, whatever the
+    view): the task spec's expert settings and target, then ``overrides`` (None: keep)."""
+    spec = check_task(task)
+    kw = {"target": spec.expert_target, **spec.expert_defaults}
     kw.update({k: v for k, v in overrides.items() if v is not None})
-    return ExpertConfig(task=spec.name, **kw)
+    cfg = ExpertConfig(task=spec.name, **kw)
+    if cfg.algo not in TRAINABLE:
+        raise ValueError(f"experts train with {' or '.join(TRAINABLE)}, not {cfg.algo!r}")
+    return cfg
 
 
 def stop_checks(policy, cfg: ExpertConfig, target: float) -> tuple[bool, str]:
@@ -86,8 +100,6 @@ def stop_checks(policy, cfg: ExpertConfig, target: float) -> tuple[bool, str]:
     if table < cfg.stop_at(target):
         return False, report
     if cfg.demo_episodes > 0:
-        from bmil.data.record import rollout_episodes
-
         # the recorder's own batched rollout: a per-episode one differs in the last float bits,
         # which a falling Humanoid turns into other episodes (5101.9 against 5103.0 recorded)
         demos = float(rollout_episodes(policy, spec.env_id, cfg.demo_episodes, seed=0)["episode_returns"].mean())
@@ -97,32 +109,32 @@ def stop_checks(policy, cfg: ExpertConfig, target: float) -> tuple[bool, str]:
     return True, report
 
 
-def _algo_class(name: str):
-    if name == "sac":
-        from stable_baselines3 import SAC
-
-        return SAC
-    if name == "tqc":
-        from sb3_contrib import TQC
-
-        return TQC
-    raise ValueError(f"unknown expert algorithm {name!r}; known: sac, tqc")
+def algo_class(name: str):
+    """The SB3 / sb3-contrib algorithm class of a name in ALGORITHMS."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}")
+    module, cls = ALGORITHMS[name]
+    return getattr(importlib.import_module(module), cls)  # imported when used: they are slow to import
 
 
 def expert_dir(task: str) -> Path:
+    """Where a suite task's expert ships inside the package."""
     spec, _ = parse_task(task)
-    return ASSETS / "experts" / spec.name
+    return ASSETS / "experts" / spec.file_name
 
 
-def evaluate_policy(policy, env_id: str, episodes: int, seed: int = 10_000, deterministic: bool = True):
-    """Mean and std of the true return over `episodes` seeded episodes."""
-    env = gym.make(env_id)
+def evaluate_policy(policy, task: str, episodes: int, seed: int = 10_000, deterministic: bool = True):
+    """Mean and std of the true return over `episodes` seeded episodes of any task name (a
+    Gymnasium id included); the policy reads the task's view and follows SB3's predict protocol."""
+    env = make_env(task)
     returns, lengths = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         done, ret, n = False, 0.0, 0
+        state, start = None, np.ones(1, bool)
         while not done:
-            act, _ = policy.predict(obs, deterministic=deterministic)
+            act, state = policy.predict(obs, state=state, episode_start=start, deterministic=deterministic)
+            start = np.zeros(1, bool)
             obs, r, term, trunc, _ = env.step(act)
             ret += float(r)
             n += 1
@@ -168,7 +180,7 @@ _MODEL_FIELDS = ("task", "algo", "seed", "learning_starts", "buffer_size", "batc
 
 def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progress: bool = True) -> dict:
     """Train (or resume) an expert; returns the 20-episode evaluation of the best policy."""
-    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.callbacks import BaseCallback  # slow to import, needed only here
 
     torch.set_num_threads(1)  # two experts share this 2-core machine
     out = Path(out)
@@ -184,8 +196,8 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
         if changed:
             print("resuming with the run's own settings; ignored: " + ", ".join(changed))
         cfg = ExpertConfig(**{**asdict(cfg), **kept})
-    spec, _ = parse_task(cfg.task)
-    Algo = _algo_class(cfg.algo)
+    spec = check_task(cfg.task)
+    Algo = algo_class(cfg.algo)
     state = {"config": asdict(cfg), "best_eval": -np.inf, "evals": [], "started": time.time(), "commit": git_commit()}
     env = gym.make(spec.env_id)
     if resume and latest is None:
@@ -208,9 +220,8 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
         model = Algo("MlpPolicy", env, seed=cfg.seed, learning_starts=cfg.learning_starts,
                      buffer_size=cfg.buffer_size, batch_size=cfg.batch_size, learning_rate=cfg.learning_rate,
                      policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
-    stop_at = cfg.stop_at(spec.expert_target)
-
-    from tqdm import tqdm
+    target = cfg.target
+    stop_at = cfg.stop_at(target) if target is not None else None
 
     bar = tqdm(total=cfg.timesteps, initial=model.num_timesteps, unit="step", disable=not progress,
                dynamic_ncols=True, smoothing=0.05, desc=spec.name)
@@ -232,10 +243,10 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
                 sps = (n - self.s0) / max(time.time() - self.t0, 1e-9)
                 state["evals"].append({"steps": n, "return_mean": ev["return_mean"], "time": time.time()})
                 stop = False
-                if ev["return_mean"] >= stop_at:
+                if stop_at is not None and ev["return_mean"] >= stop_at:
                     # any policy that scores this high is checked, not only a new best: a run
                     # can pass its best score on the evaluation seeds yet not be robust
-                    stop, report = stop_checks(self.model.policy, cfg, spec.expert_target)
+                    stop, report = stop_checks(self.model.policy, cfg, target)
                     print(f"  stop check at {n}: {report}: {'passed' if stop else 'not yet'}")
                 if ev["return_mean"] > state["best_eval"] or stop:
                     state["best_eval"] = ev["return_mean"]  # the score of the policy saved below
@@ -273,8 +284,21 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
     return final
 
 
+def run_algorithm(folder: str | Path) -> str | None:
+    """The algorithm of an expert folder: its expert.json's, else its last checkpoint's (a run still training)."""
+    folder = Path(folder)
+    if (folder / "expert.json").exists():
+        return read_json(folder / "expert.json")["algo"]
+    latest = _Checkpointer(folder).latest()
+    return read_json(latest / "state.json")["config"]["algo"] if latest is not None else None
+
+
 def ship_expert(task: str, run_dir: str | Path) -> Path:
-    """Copy a finished run's best policy and its evaluation into the package assets."""
+    """Copy a finished run's best policy and its evaluation into the package assets (suite tasks)."""
+    spec, _ = parse_task(task)
+    if not spec.suite:
+        raise ValueError(f"only the suite's tasks ship experts inside the package; {spec.name}'s expert stays in "
+                         f"its run folder {run_dir}: pass it as `--policy {run_dir}`")
     run_dir = Path(run_dir)
     dest = expert_dir(task)
     dest.mkdir(parents=True, exist_ok=True)
@@ -284,22 +308,45 @@ def ship_expert(task: str, run_dir: str | Path) -> Path:
     return dest
 
 
+def file_fingerprint(path: str | Path) -> str:
+    """A short hash of a file: tells which policy a dataset came from."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def expert_fingerprint(task: str) -> str | None:
     """A short hash of the shipped expert's weights: tells which expert a cached dataset came from."""
     path = expert_dir(task) / "policy.pt"
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.exists() else None
+    return file_fingerprint(path) if path.exists() else None
 
 
 def load_expert(task: str):
-    """The shipped expert policy of a task (an SB3 policy with ``predict``)."""
+    """The shipped expert policy of a task (an SB3 policy with ``predict``) and its expert.json."""
+    spec, _ = parse_task(task)
     d = expert_dir(task)
     path = d / "policy.pt"
     if not path.exists():
-        raise FileNotFoundError(f"no shipped expert for {parse_task(task)[0].name} at {path}; "
-                                f"train one with `bmil expert train {parse_task(task)[0].name}` and ship it "
-                                f"with `bmil expert ship`")
+        if spec.suite:
+            how = (f"train one with `bmil expert train {spec.name}` and ship it with `bmil expert ship`, "
+                   f"or pass your own with --policy")
+        else:
+            how = (f"only the suite's tasks ship one; train one with `bmil expert train {spec.name} --out DIR` "
+                   f"and pass it with `--policy DIR`")
+        raise FileNotFoundError(f"no shipped expert for {spec.name} at {path}; {how}")
     info = read_json(d / "expert.json")
     return load_policy(path, info["algo"]), info
+
+
+def expert_metadata(info: dict, policy_file: str | Path, source: str) -> dict:
+    """What a dataset records about the expert it came from."""
+    return {"expert_return": info.get("return_mean"), "expert_algo": info.get("algo"),
+            "expert_sha256": file_fingerprint(policy_file), "policy": source}
+
+
+def shipped_expert(task: str) -> LoadedPolicy:
+    """A task's shipped expert, ready to record from (it reads the full observation)."""
+    spec, _ = parse_task(task)
+    policy, info = load_expert(spec.name)
+    return LoadedPolicy(policy, spec.name, expert_metadata(info, expert_dir(spec.name) / "policy.pt", SHIPPED))
 
 
 def load_policy(path: str | Path, algo: str):
@@ -308,4 +355,4 @@ def load_policy(path: str | Path, algo: str):
     if not path.exists():
         raise FileNotFoundError(f"no policy file at {path}")
     # the policy class the algorithm trains ("MlpPolicy"), from the one algorithm lookup
-    return _algo_class(algo).policy_aliases["MlpPolicy"].load(path, device="cpu")
+    return algo_class(algo).policy_aliases["MlpPolicy"].load(path, device="cpu")
