@@ -15,31 +15,79 @@ def _print_json(obj) -> None:
 
 
 # ---------------------------------------------------------------- tasks
+def describe_task(task: str) -> dict:
+    """What bmil makes of a task name: its base task, observation blocks, view and spec data."""
+    from bmil.envs import check_task, make_env, observation_info, parse_task, task_mask
+
+    spec = check_task(task)
+    _, view = parse_task(task)
+    info = observation_info(task)
+    mask = task_mask(task)
+    env = make_env(spec.name)
+    act = env.action_space.shape[0]
+    env.close()
+    blocks = {b: [s.start, s.stop - 1] for b, s in (info.blocks or {}).items()}
+    return {"task": task, "base_task": spec.name, "env_id": spec.env_id, "suite": spec.suite,
+            "full_obs_dim": info.size, "blocks": blocks, "view": None if view is None else str(view),
+            "obs_dim": info.size if mask is None else len(mask), "kept": None if mask is None else mask.tolist(),
+            "act_dim": act, "expert_target": spec.expert_target, "envpool": spec.envpool,
+            "agent_defaults": spec.agent_defaults}
+
+
+def _ranges(idx: list[int]) -> str:
+    """[0, 1, 2, 8] -> '0-2, 8'."""
+    runs, start = [], 0
+    for k in range(1, len(idx) + 1):
+        if k == len(idx) or idx[k] != idx[k - 1] + 1:
+            runs.append(f"{idx[start]}-{idx[k - 1]}" if k - 1 > start else f"{idx[start]}")
+            start = k
+    return ", ".join(runs)
+
+
 def cmd_tasks(args) -> None:
-    from bmil.envs import TASKS, task_mask
-    from bmil.data.dataset import full_obs_dim
+    if args.task:
+        d = describe_task(args.task)
+        if args.json:
+            _print_json(d)
+            return
+        blocks = ", ".join(f"{b} ({a}-{z})" if z > a else f"{b} ({a})" for b, (a, z) in d["blocks"].items())
+        rows = [("base task", f"{d['base_task']} (gymnasium.make({d['env_id']!r}))"),
+                ("full obs", f"{d['full_obs_dim']}: {blocks or 'no named blocks (views are indices)'}"),
+                ("view", "none (the full observation)" if d["view"] is None
+                 else f"{d['view']} keeps {d['obs_dim']}: {_ranges(d['kept'])}"),
+                ("actions", d["act_dim"]),
+                ("expert target", d["expert_target"] or "none (expert training runs its whole budget)"),
+                ("envpool", "yes" if d["envpool"] else "no"), ("agent defaults", d["agent_defaults"] or "none")]
+        for k, v in rows:
+            print(f"{k:15s} {v}")
+        return
+    from bmil.envs import TASKS, observation_info, task_mask
 
     rows = []
     for name, spec in TASKS.items():
         rows.append({"task": name, "v2_full": spec.v2_full, "v2_partial": spec.v2_partial,
-                     "v5_full": full_obs_dim(name), "P": len(task_mask(f"{name}-P")), "V": len(task_mask(f"{name}-V")),
-                     "expert_target": spec.expert_target})
+                     "v5_full": observation_info(name).size, "P": len(task_mask(f"{name}-P")),
+                     "V": len(task_mask(f"{name}-V")), "expert_target": spec.expert_target})
     if args.json:
         _print_json(rows)
     else:
         print(f"{'task':24s} {'v2 full':>7s} {'v2 P':>5s} {'v5 full':>7s} {'v5 P':>5s} {'v5 V':>5s}")
         for r in rows:
             print(f"{r['task']:24s} {r['v2_full']:7d} {r['v2_partial']:5d} {r['v5_full']:7d} {r['P']:5d} {r['V']:5d}")
+        print("Any Gymnasium task with Box spaces works too, with a view in brackets: `bmil tasks Swimmer-v5[qpos]`.")
 
 
 # ---------------------------------------------------------------- experts
 def cmd_expert_train(args) -> None:
-    from bmil.experts.train import default_config, ship_expert, train_expert
-
     import dataclasses
 
-    from bmil.experts.train import ExpertConfig
+    from bmil.envs import parse_task
+    from bmil.experts.train import ExpertConfig, default_config, ship_expert, train_expert
 
+    spec, view = parse_task(args.task)
+    if args.ship and not spec.suite:  # refused now, not after hours of training
+        raise ValueError(f"--ship writes into the installed package, for the suite's tasks only; "
+                         f"{spec.name}'s expert stays in its --out folder")
     kinds = {f.name: f.type for f in dataclasses.fields(ExpertConfig)}
     extra = {}
     for a in args.set:
@@ -48,8 +96,14 @@ def cmd_expert_train(args) -> None:
             raise ValueError(f"unknown expert config field {k!r}; known: {', '.join(n for n in kinds if n != 'task')}")
         extra[k] = json.loads(v) if v[:1] in "[{" else (float(v) if "float" in str(kinds[k]) else
                                                           int(v) if str(kinds[k]) == "int" else v)
-    cfg = default_config(args.task, algo=args.algo, timesteps=args.timesteps, seed=args.seed, **extra)
-    out = args.out or f"runs/experts/{cfg.task}"
+    cfg = default_config(args.task, algo=args.algo, timesteps=args.timesteps, seed=args.seed, target=args.target,
+                         **extra)
+    if view is not None:
+        print(f"experts train on the full observation: training {spec.name}, the base task of {args.task}")
+    if cfg.target is None:
+        print(f"{spec.name} has no expert target: training for {cfg.timesteps} steps and keeping the best policy "
+              f"(--target R stops once it is reached)")
+    out = args.out or f"runs/experts/{spec.file_name}"
     result = train_expert(cfg, out, resume=args.resume)
     if args.ship:
         print(f"shipped to {ship_expert(cfg.task, out)}")
@@ -58,21 +112,18 @@ def cmd_expert_train(args) -> None:
 
 
 def cmd_expert_eval(args) -> None:
-    from bmil.envs import parse_task
-    from bmil.experts.train import default_config, evaluate_policy, load_expert, load_policy
+    from bmil.experts.train import evaluate_policy
+    from bmil.policies import resolve_policy
 
-    spec, _ = parse_task(args.task)
-    if args.policy:  # a run's policy, e.g. to check a candidate before shipping it
-        policy, info = load_policy(args.policy, args.algo or default_config(spec.name).algo), {}
-    else:
-        policy, info = load_expert(spec.name)
-    res = evaluate_policy(policy, spec.env_id, args.episodes, seed=args.seed)
-    res.update(task=spec.name, policy=str(args.policy or "shipped"), committed_return_mean=info.get("return_mean"))
+    loaded = resolve_policy(args.policy, args.task, args.algo)
+    res = evaluate_policy(loaded.policy, loaded.task, args.episodes, seed=args.seed)
+    committed = loaded.metadata.get("expert_return") if args.policy is None else None  # the shipped table's number
+    res.update(task=loaded.task, policy=str(args.policy or "shipped"), committed_return_mean=committed)
     if args.json:
         _print_json(res)
     else:
-        committed = f" (committed table: {info['return_mean']:.1f})" if info else ""
-        print(f"{spec.name}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} episodes{committed}")
+        note = f" (committed table: {committed:.1f})" if committed is not None else ""
+        print(f"{loaded.task}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} episodes{note}")
 
 
 def cmd_expert_table(args) -> None:
@@ -107,16 +158,16 @@ def cmd_expert_ship(args) -> None:
 
 # ---------------------------------------------------------------- demos
 def cmd_demos_record(args) -> None:
-    from bmil.data.record import record_demos
+    from bmil.policies import record_demos
 
-    record_demos(args.task, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
-                 stochastic=args.stochastic)
+    record_demos(args.task, policy=args.policy, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
+                 stochastic=args.stochastic, algo=args.algo)
 
 
 def cmd_demos_info(args) -> None:
-    from bmil.data.dataset import load_demos
+    from bmil.experts.demos import load_or_record_demos
 
-    d = load_demos(args.task, path=args.path)
+    d = load_or_record_demos(args.task, path=args.path)
     info = d.info(args.task)
     if args.json:
         _print_json(info)
@@ -126,10 +177,10 @@ def cmd_demos_info(args) -> None:
 
 
 def cmd_demos_export(args) -> None:
-    from bmil.data.dataset import load_demos
     from bmil.data.minari_io import export_minari
+    from bmil.experts.demos import load_or_record_demos
 
-    ds = export_minari(load_demos(args.task, path=args.path), args.dataset_id)
+    ds = export_minari(load_or_record_demos(args.task, path=args.path), args.dataset_id)
     print(f"wrote Minari dataset {ds.spec.dataset_id} ({ds.total_episodes} episodes)")
 
 
@@ -145,32 +196,38 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bmil", description="Belief-module imitation learning in POMDPs (UAI 2019).")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("tasks", help="list the task suite and its observation sizes")
+    s = sub.add_parser("tasks", help="list the task suite, or describe any task (observation blocks, view)")
+    s.add_argument("task", nargs="?", help="a task name, e.g. Swimmer-v5[qpos], Pendulum-v1[0,1] or Hopper-P")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_tasks)
 
     ex = sub.add_parser("expert", help="train, evaluate and ship experts (full observation)")
     exs = ex.add_subparsers(dest="expert_command", required=True)
-    s = exs.add_parser("train", help="train an expert with SB3/sb3-contrib, resumably")
+    s = exs.add_parser("train", help="train an expert with SB3/sb3-contrib, resumably (any task: its full observation)")
     s.add_argument("task")
-    s.add_argument("--algo", choices=["sac", "tqc"], default=None)
+    s.add_argument("--algo", default=None, help="sac or tqc (default: the task's, else sac)")
     s.add_argument("--timesteps", type=int, default=None)
     s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--target", type=float, default=None,
+                   help="expert level that enables the stop rule (default: the suite task's; other tasks train "
+                        "for --timesteps and keep the best policy)")
     s.add_argument("--out", default=None, help="run folder (default runs/experts/TASK)")
     s.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
-    s.add_argument("--ship", action="store_true", help="copy the best policy into the package assets at the end")
+    s.add_argument("--ship", action="store_true",
+                   help="copy the best policy into the package assets at the end (suite tasks only)")
     s.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an ExpertConfig field, e.g. --set eval_episodes=20 --set stop_return=99999")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_expert_train)
-    s = exs.add_parser("eval", help="evaluate the shipped expert (or a run's policy) on the true return")
+    s = exs.add_parser("eval", help="evaluate the shipped expert (or any --policy) on the true return")
     s.add_argument("task")
     s.add_argument("--episodes", type=int, default=20)
     s.add_argument("--seed", type=int, default=10_000,
                    help="episode i resets with seed + i (10000: the table's seeds; 0: the demonstrations', "
                         "which `bmil demos record` rolls out batched, so a chaotic task may differ slightly)")
-    s.add_argument("--policy", help="a policy file instead of the shipped expert, e.g. runs/experts/TASK/best_policy.pt")
-    s.add_argument("--algo", choices=["sac", "tqc"], help="the --policy's algorithm (default: the task's expert default)")
+    s.add_argument("--policy", help="instead of the shipped expert: an expert folder (runs/experts/TASK), a policy "
+                                    "file (best_policy.pt), an SB3 .zip, or a bmil run")
+    s.add_argument("--algo", help="the --policy's SB3 algorithm where the file does not say (sac, tqc, ppo, ...)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_expert_eval)
     s = exs.add_parser("table", help="Markdown table of the shipped experts (docs/experts.md)")
@@ -182,14 +239,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     de = sub.add_parser("demos", help="record, inspect, export and import demonstrations")
     des = de.add_subparsers(dest="demos_command", required=True)
-    s = des.add_parser("record", help="roll the shipped expert out, seeded")
+    s = des.add_parser("record", help="roll a policy (default: the shipped expert) out, seeded, into a dataset")
     s.add_argument("task")
+    s.add_argument("--policy", default=None,
+                   help="an expert folder (expert.json + policy.pt or best_policy.pt), an SB3 policy file (.pt) or "
+                        "model (.zip), or a trained bmil run (its folder or model.pt); default: the shipped expert")
+    s.add_argument("--algo", default=None, help="the --policy's SB3 algorithm where the file does not say")
     s.add_argument("--episodes", type=int, default=50)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", default=None)
-    s.add_argument("--ship", action="store_true", help="write into the package assets instead of the cache")
+    s.add_argument("--seed", type=int, default=0, help="episode i resets with seed + i")
+    s.add_argument("--out", default=None, help="dataset file (default: the cache, where training finds it)")
+    s.add_argument("--ship", action="store_true", help="write into the package assets (suite tasks only)")
     s.add_argument("--stochastic", action="store_true",
-                   help="sample the expert's actions instead of taking its mean action")
+                   help="sample the policy's actions instead of taking its mean action")
     s.set_defaults(func=cmd_demos_record)
     s = des.add_parser("info", help="summary of a task's dataset")
     s.add_argument("task")

@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from bmil.algos.streams import ObsStack
+from bmil.envs import make_env
 
 
 class PolicyRunner:
@@ -49,9 +50,7 @@ class PolicyRunner:
 def run_episodes(model, env_name: str, obs_rms, obs_clip: float, episodes: int, deterministic: bool,
                  seed: int = 10_000, record=None, max_steps: int | None = None, make_kwargs: dict | None = None) -> dict:
     """Run `episodes` seeded episodes side by side; ``record(i, features, info, env)`` sees every step."""
-    import gymnasium as gym
-
-    envs = [gym.make(env_name, **(make_kwargs or {})) for _ in range(episodes)]
+    envs = [make_env(env_name, **(make_kwargs or {})) for _ in range(episodes)]  # env_name: any task name
     obs, infos = [], []
     for i, e in enumerate(envs):
         o, inf = e.reset(seed=seed + i)

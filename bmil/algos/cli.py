@@ -33,12 +33,11 @@ def cmd_train(args) -> None:
 
 def cmd_eval(args) -> None:
     from bmil.algos.trainer import evaluate_model, load_policy
-    from bmil.envs import env_id
     from pathlib import Path
 
     path = Path(args.run)
     cfg, model, rms = load_policy(path / "model.pt" if path.is_dir() else path)
-    res = evaluate_model(model, env_id(cfg.task), rms, cfg.rollout.obs_clip, args.episodes,
+    res = evaluate_model(model, cfg.task, rms, cfg.rollout.obs_clip, args.episodes,
                          deterministic=args.deterministic, seed=args.seed)
     res.update(algo=cfg.algo, task=cfg.task, seed=cfg.seed, deterministic=args.deterministic)
     if args.json:

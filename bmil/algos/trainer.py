@@ -34,7 +34,7 @@ from bmil.algos import losses as L
 from bmil.algos.config import TrainConfig, migrate, paper_timesteps
 from bmil.algos.streams import EpisodeReplay, EpisodeStreams, ObsStack, to_torch
 from bmil.data import load_demos
-from bmil.envs import env_id, parse_task
+from bmil.envs import parse_task
 from bmil.envs.vector import make_vector_env
 from bmil.nets.model import BMILModel
 from bmil.utils.io import atomic_write, git_commit, write_json
@@ -105,7 +105,7 @@ class Trainer:
             torch.set_num_threads(cfg.run.threads)
         self.device = torch.device(cfg.run.device)
         spec, view = parse_task(cfg.task)
-        self.env_id = env_id(cfg.task)
+        self.env_id = cfg.task  # evaluation makes it with bmil.envs.make_env (any task name)
         # seeding: python, numpy, torch and each environment
         random.seed(cfg.seed)
         np.random.seed(cfg.seed)

@@ -9,21 +9,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
-from bmil.envs import env_id, observation_blocks, parse_task, task_mask
+from bmil.envs import observation_info, task_mask
 
 
 def hidden_sensors(task: str) -> tuple[np.ndarray, list[str]]:
-    """Indices (in the full observation) and names of the sensors a task's view removes."""
-    spec, view = parse_task(task)
-    if view is None:
+    """Indices (in the full observation) and names of the sensors a task's view removes
+    (``qvel[2]``; ``obs[5]`` for an environment without named blocks)."""
+    mask = task_mask(task)
+    if mask is None:
         return np.zeros(0, np.int64), []
-    env = gym.make(spec.env_id)
-    blocks = observation_blocks(env)
-    env.close()
-    kept = set(task_mask(task).tolist())
+    info = observation_info(task)
+    blocks = info.blocks or {"obs": slice(0, info.size)}
+    kept = set(mask.tolist())
     idx, names = [], []
     for name, sl in blocks.items():
         for j, i in enumerate(range(sl.start, sl.stop)):
@@ -61,7 +60,7 @@ def probe_run(run_dir: str | Path, episodes: int = 20, alpha: float = 1.0, deter
         feats[i].append(f)
         targets[i].append(info["full_obs"][idx])
 
-    run_episodes(model, env_id(cfg.task), rms, cfg.rollout.obs_clip, episodes, deterministic, seed, record=record)
+    run_episodes(model, cfg.task, rms, cfg.rollout.obs_clip, episodes, deterministic, seed, record=record)
     result = {"algo": cfg.algo, "task": cfg.task, "seed": cfg.seed, "source": source, "episodes": episodes,
               "train_episodes": episodes // 2, "alpha": alpha, "hidden_sensors": len(idx)}
     if len(idx) == 0:
