@@ -273,6 +273,19 @@ def test_bmil_run_policy_records_the_full_observation(tmp_path):
     assert d.full_obs_dim == 4 and d.metadata["policy_task"] == "InvertedPendulum-P"
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("task", ["Pendulum-v1", "Swimmer-v5"])
+def test_minari_round_trip_of_tasks_outside_the_suite(task):
+    from bmil.data.minari_io import export_minari, import_minari
+
+    d = record(LoadedPolicy(_Counting(), task), episodes=2)
+    ds = export_minari(d)
+    back = import_minari(ds.spec.dataset_id)
+    assert back.metadata["task"] == task
+    np.testing.assert_array_equal(back.observations, d.observations)
+    np.testing.assert_array_equal(back.actions, d.actions)
+
+
 def test_load_demos_only_loads_and_says_how_to_record():
     with pytest.raises(FileNotFoundError, match=r"bmil demos record Swimmer-v5 --policy DIR --episodes 50.*"
                                                 r"bmil expert train Swimmer-v5 --out DIR"):
