@@ -142,10 +142,10 @@ class RolloutConfig:
     # (the 2018 code); False: every stream draws from all of them.
     expert_partition: bool = True
     obs_clip: float = F(10.0, gt=0)
-    # "gymnasium" (SyncVectorEnv) or "envpool" (EnvPool's C++ pool, faster; for the tasks whose
-    # EnvPool dynamics match Gymnasium's, see bmil.envs.vector.ENVPOOL_TASKS). Evaluation always
-    # runs on Gymnasium.
-    env_backend: Literal["gymnasium", "envpool"] = "gymnasium"
+    # "gymnasium" (SyncVectorEnv), "envpool" (EnvPool's C++ pool, faster; only for the tasks whose
+    # EnvPool dynamics match Gymnasium's, TaskSpec.envpool) or "auto" (EnvPool where it matches).
+    # Evaluation always runs on Gymnasium.
+    env_backend: Literal["gymnasium", "envpool", "auto"] = "gymnasium"
 
 
 @dataclass

@@ -37,8 +37,8 @@ from bmil.algos.policy import BMILPolicy
 from bmil.algos.sources import ExpertSource, ReplaySource
 from bmil.algos.streams import to_torch
 from bmil.algos.update import NonFiniteError, Updater
-from bmil.data import load_demos
 from bmil.envs import parse_task
+from bmil.experts.demos import load_or_record_demos
 from bmil.envs.vector import make_vector_env
 from bmil.nets.model import BMILModel
 from bmil.utils.io import git_commit, write_json
@@ -96,7 +96,7 @@ class Trainer:
         """The demonstrations, cut to the agent's view."""
         cfg, r = self.cfg, self.cfg.rollout
         _, view = parse_task(cfg.task)
-        demos = load_demos(cfg.task, path=cfg.demos_path)
+        demos = load_or_record_demos(cfg.task, path=cfg.demos_path)
         n = min(r.num_demos, demos.num_episodes)
         if n < r.num_demos:
             print(f"the dataset holds {demos.num_episodes} episodes, fewer than rollout.num_demos={r.num_demos}: "
