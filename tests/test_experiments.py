@@ -52,7 +52,7 @@ def test_resumed_sweep_skips_finished_and_reports_failures(swept, tmp_path):
     results = sweep(specs[:1] + broken + fresh, out, backend="local", workers=2)
     by = {r["out"]: r for r in results}
     assert by[specs[0].out]["status"] == "skipped (done)"
-    assert by[broken[0].out]["status"] == "failed" and "window must be 'original' or 'paper'" in by[broken[0].out]["log_tail"]
+    assert by[broken[0].out]["status"] == "failed" and "model.window: 'diagonal' is not allowed" in by[broken[0].out]["log_tail"]
     assert by[fresh[0].out]["status"] == "done"
 
 

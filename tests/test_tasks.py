@@ -153,7 +153,7 @@ def test_spec_agent_defaults_reach_make_config(monkeypatch):
     spec = dataclasses.replace(TASKS["Hopper"], agent_defaults={"model.belief_dim": 7, "rollout.num_envs": 3})
     monkeypatch.setitem(TASKS, "Hopper", spec)
     cfg = make_config("gail", "Hopper-P")
-    assert cfg.model.belief_dim == 7 and cfg.rollout.num_envs == 3 and cfg.model.belief is False  # the preset's field
+    assert cfg.model.belief_dim == 7 and cfg.rollout.num_envs == 3 and cfg.model.belief == "none"  # the preset's field
     monkeypatch.setitem(TASKS, "Hopper", dataclasses.replace(spec, agent_defaults={"model.nope": 1}))
     with pytest.raises(ValueError, match="unknown config field 'model.nope'"):
         make_config("bmil", "Hopper-P")
