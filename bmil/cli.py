@@ -107,16 +107,21 @@ def cmd_expert_ship(args) -> None:
 
 # ---------------------------------------------------------------- demos
 def cmd_demos_record(args) -> None:
+    from bmil.data.dataset import load_file
     from bmil.data.record import record_demos
 
-    record_demos(args.task, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
-                 stochastic=args.stochastic)
+    path = record_demos(args.task, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
+                        stochastic=args.stochastic)
+    if args.storage != "full":  # rewrite the recorded file in the lean storage (it loads to the same arrays)
+        d = load_file(path)
+        d.save(path, storage=args.storage)
+        print(f"stored as {args.storage}: {path.stat().st_size / 1e6:.1f} MB, content sha256 {d.content_hash()}")
 
 
 def cmd_demos_info(args) -> None:
     from bmil.data.dataset import load_demos
 
-    d = load_demos(args.task, path=args.path)
+    d = load_demos(args.task, path=args.path, clip_actions=args.clip_actions)
     info = d.info(args.task)
     if args.json:
         _print_json(info)
@@ -129,16 +134,17 @@ def cmd_demos_export(args) -> None:
     from bmil.data.dataset import load_demos
     from bmil.data.minari_io import export_minari
 
-    ds = export_minari(load_demos(args.task, path=args.path), args.dataset_id)
+    ds = export_minari(load_demos(args.task, path=args.path, clip_actions=args.clip_actions), args.dataset_id)
     print(f"wrote Minari dataset {ds.spec.dataset_id} ({ds.total_episodes} episodes)")
 
 
 def cmd_demos_import(args) -> None:
     from bmil.data.minari_io import import_minari
 
-    d = import_minari(args.dataset_id, args.task)
+    d = import_minari(args.dataset_id, args.task, clip_actions=args.clip_actions)
     d.save(args.out)
-    print(f"imported {d.num_episodes} episodes ({d.num_steps} steps) of {d.metadata['task']} -> {args.out}")
+    print(f"imported {d.num_episodes} episodes ({d.num_steps} steps) of {d.metadata['task']} -> {args.out} "
+          f"(content sha256 {d.content_hash()})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,21 +196,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ship", action="store_true", help="write into the package assets instead of the cache")
     s.add_argument("--stochastic", action="store_true",
                    help="sample the expert's actions instead of taking its mean action")
+    s.add_argument("--storage", choices=["full", "mujoco-state"], default="full",
+                   help="full (default), or mujoco-state: keep the simulator state and recompute the rest on load "
+                        "(lossless, for MuJoCo tasks with derived observation blocks such as Humanoid's)")
     s.set_defaults(func=cmd_demos_record)
-    s = des.add_parser("info", help="summary of a task's dataset")
+    clip_help = "clip actions outside the task's action space instead of refusing the dataset"
+    s = des.add_parser("info", help="summary of a task's dataset, with its content sha256")
     s.add_argument("task")
     s.add_argument("--path", default=None)
+    s.add_argument("--clip-actions", action="store_true", help=clip_help)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_demos_info)
     s = des.add_parser("export", help="write a task's dataset as a local Minari dataset")
     s.add_argument("task")
     s.add_argument("--path", default=None)
     s.add_argument("--dataset-id", default=None)
+    s.add_argument("--clip-actions", action="store_true", help=clip_help)
     s.set_defaults(func=cmd_demos_export)
     s = des.add_parser("import", help="read a local Minari dataset into a bmil dataset file")
     s.add_argument("dataset_id")
     s.add_argument("--task", default=None)
     s.add_argument("--out", required=True)
+    s.add_argument("--clip-actions", action="store_true", help=clip_help)
     s.set_defaults(func=cmd_demos_import)
 
     from bmil.algos.cli import add_commands

@@ -15,28 +15,53 @@ episode_returns   (E,)                    sum of rewards of each episode
 episode_seeds     (E,)                    reset seed of each episode
 metadata          ()                      JSON: task, env_id, expert return, format version, commit...
 ================  ======================  =========================================
+
+Format version 1 stores these arrays as they are (the ``full`` storage). Version 2 is the
+``mujoco-state`` storage (``bmil/data/state_storage.py``): instead of ``observations`` it stores
+``obs_state`` (the simulator-state columns), ``obs_residual`` (the rest as ulp differences
+from a recomputation) and ``obs_kept_*`` (the few values stored as they are), and its metadata records ``storage`` and ``content_sha256``; it loads to
+the same arrays. Every bmil reads version 1; full files are still written as version 1.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
+import sys
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
+import mujoco
 import numpy as np
 
+from bmil.data import state_storage
 from bmil.envs import parse_task, task_mask
-from bmil.utils.io import ASSETS, atomic_write
+from bmil.utils.io import ASSETS, atomic_write, file_sha256
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1  # the full storage, written for every dataset that is not stored lean
+SUPPORTED_VERSIONS = (1, 2)  # 2: the mujoco-state storage
+STORAGES = {"full": 1, state_storage.STORAGE: 2}
 REQUIRED = ("observations", "actions", "rewards", "terminations", "truncations", "episode_lengths",
             "episode_returns", "episode_seeds", "metadata")
+ARRAYS = REQUIRED[:-1]  # the content: what content_hash() covers, in this order
+STATE_ARRAYS = ("obs_state", "obs_residual", "obs_kept_index", "obs_kept_value")  # instead of observations, version 2
+# A policy squashed into the action space (SB3: low + (tanh(u) + 1) / 2 * (high - low)) can overshoot a bound
+# by float rounding; anything within this relative distance of the bound counts as inside.
+ACTION_TOLERANCE = 1e-6
+CLIP_HINT = ("fix the data, or clip it to the action space on load: `--clip-actions` (bmil demos info/export/import) "
+             "or the config field demos_clip_actions=true (bmil train)")
 
 
 class DatasetError(ValueError):
     """A dataset file that cannot be used, with the reason in the message."""
+
+
+def _warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
 
 
 def shipped_path(task: str) -> Path:
@@ -85,6 +110,31 @@ class Demonstrations:
     def _act_starts(self) -> np.ndarray:
         return np.concatenate([[0], np.cumsum(self.episode_lengths)[:-1]]).astype(np.int64)
 
+    def content_hash(self) -> str:
+        """sha256 (hex) of the arrays: names, dtypes, shapes and values in a fixed order, metadata excluded.
+
+        Two datasets have the same hash exactly when they hold the same data, whatever file, storage
+        or path they came from."""
+        h = hashlib.sha256()
+        for k in ARRAYS:
+            a = np.asarray(getattr(self, k))
+            a = np.ascontiguousarray(a.astype(a.dtype.newbyteorder("<"), copy=False))  # one byte order everywhere
+            h.update(f"{k} {a.dtype.str} {a.shape}\n".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
+    def select(self, episodes) -> "Demonstrations":
+        """A dataset of the given episodes (indices into this one), in that order."""
+        idx = np.asarray(episodes, np.int64).reshape(-1)
+        L, so, sa = self.episode_lengths, self._obs_starts(), self._act_starts()
+        rows_o = np.concatenate([np.arange(so[i], so[i] + L[i] + 1) for i in idx]) if len(idx) else np.zeros(0, int)
+        rows_a = np.concatenate([np.arange(sa[i], sa[i] + L[i]) for i in idx]) if len(idx) else np.zeros(0, int)
+        return Demonstrations(
+            observations=self.observations[rows_o], actions=self.actions[rows_a], rewards=self.rewards[rows_a],
+            terminations=self.terminations[rows_a], truncations=self.truncations[rows_a], episode_lengths=L[idx],
+            episode_returns=self.episode_returns[idx], episode_seeds=self.episode_seeds[idx],
+            metadata=dict(self.metadata))
+
     def episodes(self, mask: np.ndarray | None = None, n: int | None = None):
         """A list of dicts with 'obs' (T+1, d), 'actions' (T, a), 'rewards', 'terminated', 'truncated'."""
         out = []
@@ -110,13 +160,25 @@ class Demonstrations:
         check_obs_dim(self, task)
         return self.episodes(task_mask(task), n)
 
-    def save(self, path: str | Path) -> None:
-        arrays = {k: getattr(self, k) for k in REQUIRED if k != "metadata"}
-        meta = np.array(json.dumps(self.metadata))
+    def save(self, path: str | Path, storage: str = "full") -> None:
+        """Write the dataset atomically. ``storage="mujoco-state"`` keeps the simulator state and recomputes
+        the rest on load (lossless; for MuJoCo tasks whose observation has derived blocks, e.g. Humanoid's)."""
+        if storage not in STORAGES:
+            raise ValueError(f"unknown dataset storage {storage!r}; known: {', '.join(STORAGES)}")
+        arrays = {k: getattr(self, k) for k in ARRAYS}
+        meta = {k: v for k, v in self.metadata.items() if k not in ("storage", "storage_info", "content_sha256")}
+        meta["format_version"] = STORAGES[storage]
+        if storage != "full":
+            extra, info = state_storage.encode(self.observations, self.actions, self.episode_lengths,
+                                               self.episode_seeds, self.metadata["env_id"])
+            del arrays["observations"]
+            arrays.update(extra)
+            meta.update(storage=storage, storage_info=info, content_sha256=self.content_hash())
+        text = np.array(json.dumps(meta))
 
         def write(tmp: Path):
             with open(tmp, "wb") as f:
-                np.savez_compressed(f, metadata=meta, **arrays)
+                np.savez_compressed(f, metadata=text, **arrays)
 
         atomic_write(path, write)
 
@@ -131,17 +193,23 @@ class Demonstrations:
             "obs_dim": int(len(mask)),
             "full_obs_dim": self.full_obs_dim, "act_dim": int(self.actions.shape[1]),
             "expert_return": self.metadata.get("expert_return"), "format_version": self.metadata.get("format_version"),
+            "storage": self.metadata.get("storage", "full"), "sha256": self.content_hash(),
             "commit": self.metadata.get("commit"),
         }
 
 
-def full_obs_dim(task: str) -> int:
-    import gymnasium as gym
-
+def task_space(task: str) -> dict:
+    """The sizes and action bounds of a task's v5 environment, as ``check_against_task`` takes them."""
     env = gym.make(parse_task(task)[0].env_id)
-    n = env.observation_space.shape[0]
-    env.close()
-    return n
+    try:
+        return {"full_obs_dim": int(env.observation_space.shape[0]), "act_low": np.asarray(env.action_space.low),
+                "act_high": np.asarray(env.action_space.high)}
+    finally:
+        env.close()
+
+
+def full_obs_dim(task: str) -> int:
+    return task_space(task)["full_obs_dim"]
 
 
 def check_obs_dim(demos: Demonstrations, task: str) -> None:
@@ -152,20 +220,94 @@ def check_obs_dim(demos: Demonstrations, task: str) -> None:
             f"of size {expected} (its partially observed view is cut from them at load time)")
 
 
+def _episode_step(row: int, starts: np.ndarray) -> tuple[int, int]:
+    ep = int(np.searchsorted(starts, row, side="right") - 1)
+    return ep, int(row - starts[ep])
+
+
+def _list_episodes(idx, lengths, limit: int = 20) -> str:
+    items = [f"episode {int(i)} ({int(lengths[i])} step{'s' if lengths[i] != 1 else ''})" for i in idx[:limit]]
+    return ", ".join(items) + (f" and {len(idx) - limit} more" if len(idx) > limit else "")
+
+
+def check_against_task(demos: Demonstrations, *, full_obs_dim: int, act_low, act_high, source: str,
+                       min_length: int = 1, clip_actions: bool = False) -> Demonstrations:
+    """Check a dataset against a task's sizes and action bounds (``task_space(task)`` gives them).
+
+    Raises DatasetError on a wrong observation or action size, or on an action outside
+    [act_low, act_high] (unless ``clip_actions``: then a copy with clipped actions is returned).
+    Episodes shorter than ``min_length`` are dropped with a warning; none left is an error.
+    Returns the dataset to use (``demos`` itself when nothing changed).
+    """
+    task = demos.metadata.get("task", "?")
+    low = np.asarray(act_low, np.float64).reshape(-1)
+    high = np.asarray(act_high, np.float64).reshape(-1)
+    validate(demos, source)  # the shapes below need a consistent file
+    if demos.full_obs_dim != full_obs_dim:
+        raise DatasetError(
+            f"{source}: dataset observations have size {demos.full_obs_dim} but task {task} expects full "
+            f"observations of size {full_obs_dim} (its partially observed view is cut from them at load time)")
+    if demos.actions.shape[1] != len(low):
+        raise DatasetError(f"{source}: dataset actions have size {demos.actions.shape[1]} but task {task}'s action "
+                           f"space has size {len(low)}; the dataset was made for another task or another version of it")
+    a = demos.actions.astype(np.float64)
+    tol = ACTION_TOLERANCE * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
+    above, below = a > high + tol, a < low - tol
+    outside = above | below
+    if outside.any():
+        n, episodes = int(outside.sum()), np.unique(_episode_step_rows(np.flatnonzero(outside.any(1)), demos))
+        if not clip_actions:
+            row, j = (int(v) for v in np.argwhere(outside)[0])
+            ep, t = _episode_step(row, demos._act_starts())
+            side, bound = ("above the upper bound", high[j]) if above[row, j] else ("below the lower bound", low[j])
+            raise DatasetError(
+                f"{source}: action {j} at episode {ep}, step {t} is {demos.actions[row, j]:.6g}, {side} {bound:.6g} "
+                f"of task {task}'s action space ({n} of {a.size} action entries in {len(episodes)} episodes are "
+                f"outside it). The agent's actions are clipped to this space, so unclipped expert actions would "
+                f"give the discriminator a cue that is not behaviour; {CLIP_HINT}")
+    if clip_actions:
+        clipped = np.clip(a, low, high).astype(demos.actions.dtype)
+        n = int((clipped != demos.actions).sum())
+        if n:
+            print(f"{source}: clipped {n} of {a.size} action entries to task {task}'s action space", file=sys.stderr)
+            demos = dataclasses.replace(demos, actions=clipped)
+    L = demos.episode_lengths
+    short = np.flatnonzero(L < min_length)
+    if len(short) == len(L):
+        raise DatasetError(f"{source}: all {len(L)} episodes are shorter than the {min_length} steps needed "
+                           f"(longest: {int(L.max())} steps)")
+    if len(short):
+        _warn(f"{source}: dropped {len(short)} of {len(L)} episodes shorter than the {min_length} steps needed, "
+              f"training uses the other {len(L) - len(short)}: {_list_episodes(short, L)}")
+        demos = demos.select(np.flatnonzero(L >= min_length))
+    ones = np.flatnonzero(demos.episode_lengths == 1)
+    if len(ones):
+        _warn(f"{source}: {len(ones)} of {demos.num_episodes} episodes have a single step (a reset and one "
+              f"transition), kept: {_list_episodes(ones, demos.episode_lengths)}")
+    return demos
+
+
+def _episode_step_rows(rows: np.ndarray, demos: Demonstrations) -> np.ndarray:
+    """The episode of each action row."""
+    return np.searchsorted(demos._act_starts(), rows, side="right") - 1
+
+
 def _first_nonfinite(arr: np.ndarray, starts: np.ndarray) -> tuple[int, int]:
     bad = np.flatnonzero(~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1))[0]
-    ep = int(np.searchsorted(starts, bad, side="right") - 1)
-    return ep, int(bad - starts[ep])
+    return _episode_step(int(bad), starts)
 
 
 def validate(d: Demonstrations, source: str) -> None:
-    """Raise DatasetError naming the first problem found."""
+    """Raise DatasetError naming the first problem found (the file's own consistency; see also check_against_task)."""
     L = d.episode_lengths
     E = len(L)
     if E == 0:
         raise DatasetError(f"{source}: dataset holds no episodes")
     if (L <= 0).any():
         raise DatasetError(f"{source}: episode {int(np.argmax(L <= 0))} has length {int(L[L <= 0][0])}")
+    for k in ("observations", "actions"):
+        if getattr(d, k).ndim != 2:
+            raise DatasetError(f"{source}: '{k}' has shape {getattr(d, k).shape}, expected (rows, size)")
     T = int(L.sum())
     expect = {"observations": T + E, "actions": T, "rewards": T, "terminations": T, "truncations": T}
     for k, n in expect.items():
@@ -182,38 +324,101 @@ def validate(d: Demonstrations, source: str) -> None:
             raise DatasetError(f"{source}: non-finite value (NaN or inf) in '{k}' at episode {ep}, step {t}")
 
 
+def check_format_version(meta: dict, source: str) -> int:
+    v = meta.get("format_version")
+    known = f"this bmil reads integer versions {SUPPORTED_VERSIONS[0]}..{SUPPORTED_VERSIONS[-1]}"
+    if "format_version" not in meta:
+        raise DatasetError(f"{source}: the metadata has no format_version; {known}")
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise DatasetError(f"{source}: format_version {v!r} (a {type(v).__name__}) is not supported; {known}")
+    if v not in SUPPORTED_VERSIONS:
+        raise DatasetError(f"{source}: format_version {v} is not supported; {known} (a newer bmil may have "
+                           f"written it)")
+    return v
+
+
+def _decoded_cache(path: Path, meta: dict) -> Path:
+    # what the decode depends on: the file's bytes and the MuJoCo that recomputes
+    return cache_dir() / "decoded" / f"{path.stem}-{file_sha256(path)[:16]}-mujoco{mujoco.__version__}.npz"
+
+
+def _decode(path: Path, arrays: dict, meta: dict) -> np.ndarray:
+    cached = _decoded_cache(path, meta)
+    if cached.exists():
+        try:
+            with np.load(cached, allow_pickle=False) as z:
+                obs = z["observations"]
+            if obs.shape == (int(arrays["episode_lengths"].sum() + len(arrays["episode_lengths"])),
+                             arrays["obs_state"].shape[1] + arrays["obs_residual"].shape[1]):
+                return obs
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError):
+            pass  # a broken cache is decoded again
+    print(f"{path}: recomputing the observations from the stored MuJoCo states (once; cached in {cached.parent})",
+          file=sys.stderr)
+    try:
+        obs = state_storage.decode(arrays, arrays["actions"], arrays["episode_lengths"],
+                                   arrays["episode_seeds"], meta["env_id"])
+    except (KeyError, ValueError, gym.error.Error) as e:
+        raise DatasetError(f"{path}: cannot recompute the observations of this {meta.get('storage')} file "
+                           f"({type(e).__name__}: {e})") from e
+
+    def write(tmp: Path):
+        with open(tmp, "wb") as f:
+            np.savez(f, observations=obs)
+
+    atomic_write(cached, write)
+    return obs
+
+
 def load_file(path: str | Path) -> Demonstrations:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no dataset at {path}")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in REQUIRED if k not in z.files]
+            if "metadata" not in z.files:
+                raise DatasetError(f"{path}: not a bmil dataset, missing ['metadata']")
+            meta_text = str(z["metadata"])
+            try:
+                meta = json.loads(meta_text)
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"{path}: corrupt metadata ({e})") from e
+            if not isinstance(meta, dict):
+                raise DatasetError(f"{path}: corrupt metadata (a JSON {type(meta).__name__}, not an object)")
+            version = check_format_version(meta, str(path))
+            keys = list(ARRAYS) if version == 1 else [k for k in ARRAYS if k != "observations"] + list(STATE_ARRAYS)
+            missing = [k for k in keys if k not in z.files]
             if missing:
-                raise DatasetError(f"{path}: not a bmil dataset, missing {missing}")
-            arrays = {k: z[k] for k in REQUIRED}
+                raise DatasetError(f"{path}: not a bmil dataset of format version {version}, missing {missing}")
+            arrays = {k: z[k] for k in keys}
     except DatasetError:
         raise
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
         raise DatasetError(f"{path}: corrupt or truncated dataset file ({type(e).__name__}: {e}); "
                            f"delete it and record it again") from e
-    try:
-        meta = json.loads(str(arrays.pop("metadata")))
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: corrupt metadata ({e})") from e
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format version {meta.get('format_version')} is not supported "
-                           f"(this bmil reads version {FORMAT_VERSION})")
+    if version == 2:
+        if meta.get("storage") != state_storage.STORAGE:
+            raise DatasetError(f"{path}: format version 2 with unknown storage {meta.get('storage')!r}")
+        arrays["observations"] = _decode(path, arrays, meta)
+        for k in STATE_ARRAYS:
+            del arrays[k]
     d = Demonstrations(metadata=meta, **arrays)
     validate(d, str(path))
+    if version == 2 and d.content_hash() != meta.get("content_sha256"):
+        _warn(f"{path}: the observations recomputed here differ in their last digits from those recorded "
+              f"(content sha256 {d.content_hash()[:12]} here, {str(meta.get('content_sha256'))[:12]} recorded): "
+              f"MuJoCo {mujoco.__version__} on this machine computes differently from MuJoCo "
+              f"{meta.get('storage_info', {}).get('mujoco')} on the recording one")
     return d
 
 
-def load_demos(task: str, path: str | Path | None = None, regenerate: bool = True) -> Demonstrations:
+def load_demos(task: str, path: str | Path | None = None, regenerate: bool = True, *, min_length: int = 1,
+               clip_actions: bool = False) -> Demonstrations:
     """Load a task's demonstrations: an explicit path, the shipped file, or the cache.
 
     When no dataset exists but an expert is shipped, the dataset is regenerated
-    deterministically from it (50 seeded episodes) and cached.
+    deterministically from it (50 seeded episodes) and cached. The dataset is checked
+    against the task (``check_against_task``: sizes, action bounds, ``min_length``).
     """
     spec, _ = parse_task(task)
     d = None  # set below when a cache check has read the file already
@@ -250,5 +455,4 @@ def load_demos(task: str, path: str | Path | None = None, regenerate: bool = Tru
         d = load_file(p)
     if d.metadata.get("task") != spec.name:
         raise DatasetError(f"{p}: dataset is for task {d.metadata.get('task')!r}, not {spec.name!r}")
-    check_obs_dim(d, task)
-    return d
+    return check_against_task(d, **task_space(task), source=str(p), min_length=min_length, clip_actions=clip_actions)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bmil.data.dataset import FORMAT_VERSION, DatasetError, Demonstrations, validate
+from bmil.data.dataset import FORMAT_VERSION, DatasetError, Demonstrations, check_against_task, task_space, validate
 from bmil.envs import parse_task
 from bmil.utils.io import git_commit
 
@@ -41,8 +41,8 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None):
                     + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
 
 
-def import_minari(dataset_id: str, task: str | None = None) -> Demonstrations:
-    """Read a local Minari dataset of a v5 task (full observation) into the bmil format."""
+def import_minari(dataset_id: str, task: str | None = None, clip_actions: bool = False) -> Demonstrations:
+    """Read a local Minari dataset of a v5 task (full observation) into the bmil format, checked against the task."""
     import minari
 
     ds = minari.load_dataset(dataset_id)
@@ -73,7 +73,5 @@ def import_minari(dataset_id: str, task: str | None = None) -> Demonstrations:
                        episode_lengths=np.asarray(lengths, np.int64), episode_returns=np.asarray(returns),
                        episode_seeds=np.asarray(seeds, np.int64), metadata=meta)
     validate(d, f"Minari dataset {dataset_id}")
-    from bmil.data.dataset import check_obs_dim
-
-    check_obs_dim(d, spec.name)
-    return d
+    return check_against_task(d, **task_space(spec.name), source=f"Minari dataset {dataset_id}",
+                              clip_actions=clip_actions)
