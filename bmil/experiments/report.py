@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import csv
+import json
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -12,32 +15,82 @@ from bmil.experiments.plots import _read
 from bmil.utils.io import git_commit, read_json
 
 
+SUMMARY_KEYS = ("final_return_mean", "final_return_deterministic_mean", "agent_steps", "expert_return")
+
+
+def _warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
+
+
+def _read_or_skip(path: Path, what: str, need: tuple = ()) -> dict | None:
+    """A JSON object from ``path``, or None with a warning that names the file and what is wrong with it."""
+    try:
+        obj = read_json(path)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        _warn(f"{path}: unreadable {what} ({type(e).__name__}: {e}); skipping it")
+        return None
+    missing = [k for k in need if not isinstance(obj, dict) or k not in obj]
+    if not isinstance(obj, dict) or missing:
+        _warn(f"{path}: {what} lacks {missing if isinstance(obj, dict) else 'a JSON object'}; skipping it")
+        return None
+    return obj
+
+
 def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
-    """All run folders under ``paths`` and the runs that sweep manifests expect but lack a summary."""
-    runs, seen, missing = [], set(), []
-    for root in map(Path, paths):
+    """All run folders under ``paths`` and the runs that sweep manifests expect but lack a summary.
+
+    A missing folder, or no run at all, is an error; an unreadable run is named on stderr and skipped."""
+    runs, seen, missing, skipped = [], set(), [], 0
+    roots = list(map(Path, paths))
+    for root in roots:
         if not root.exists():
-            missing.append(f"{root} (no such folder)")
-            continue
-        for cfgp in sorted(root.rglob("config.json")):
+            raise FileNotFoundError(f"no such folder: {root}")
+        if not root.is_dir():
+            raise ValueError(f"{root} is not a folder; pass run or sweep folders")
+    for root in roots:
+        configs, manifests = sorted(root.rglob("config.json")), sorted(root.rglob("sweep.json"))
+        if not configs and not manifests:
+            _warn(f"no runs under {root} (no config.json found)")
+        for cfgp in configs:
             d = cfgp.parent.resolve()
             if d in seen:
                 continue
             seen.add(d)
-            c = read_json(cfgp)["config"]
+            top = _read_or_skip(cfgp, "run config", ("config",))
+            c = top["config"] if top is not None else None
+            if c is not None and not (isinstance(c, dict) and all(k in c for k in ("algo", "task", "seed"))):
+                _warn(f"{cfgp}: run config lacks algo, task or seed; skipping it")
+                c = None
+            if c is None:
+                skipped += 1
+                missing.append(f"{d}: unreadable config.json (skipped)")
+                continue
             # runs on another dataset than the task's own are a different experiment: never pool them
             algo = c["algo"] if _own_dataset(c) else f"{c['algo']} [{Path(c['demos_path']).stem}]"
             run = {"dir": d, "algo": algo, "task": c["task"], "seed": c["seed"], "summary": None, "probe": None,
-                   "budget": c.get("run", {}).get("timesteps")}
+                   "budget": (c.get("run") or {}).get("timesteps"), "demos_sha256": top.get("demos_sha256")}
             if (d / "summary.json").exists():
-                run["summary"] = read_json(d / "summary.json")
+                run["summary"] = _read_or_skip(d / "summary.json", "run summary", SUMMARY_KEYS)
+                if run["summary"] is None:
+                    skipped += 1
+                    missing.append(f"{c['algo']} / {c['task']} / seed {c['seed']} ({d}): unreadable summary.json "
+                                   f"(skipped)")
+                    continue
+                run["demos_sha256"] = run["demos_sha256"] or run["summary"].get("demos_sha256")
             if (d / "probe.json").exists():
-                run["probe"] = read_json(d / "probe.json")
+                run["probe"] = _read_or_skip(d / "probe.json", "probe result", ("source", "r2_overall"))
             runs.append(run)
-        for man in sorted(root.rglob("sweep.json")):
-            for spec in read_json(man)["runs"]:
+        for man in manifests:
+            m = _read_or_skip(man, "sweep manifest", ("runs",))
+            for spec in (m or {}).get("runs", []):
                 if not (Path(spec["out"]) / "summary.json").exists():
                     missing.append(f"{spec['algo']} / {spec['task']} / seed {spec['seed']} ({spec['out']})")
+    where = ", ".join(map(str, roots))
+    if not runs and not missing:
+        raise ValueError(f"no runs under {where} (no config.json found)")
+    if not runs and skipped:
+        raise ValueError(f"no readable runs under {where}: {skipped} skipped (see the warnings above)")
+    _split_datasets(runs)
     _split_budgets(runs)
     missing = sorted(set(missing))
     for r in runs:
@@ -46,6 +99,41 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             if not any(str(r["dir"]) in m for m in missing):
                 missing.append(tag)
     return runs, missing
+
+
+def _split_datasets(runs: list[dict]) -> None:
+    """Never pool runs of one algorithm on one task trained on different datasets (``demos_sha256``: another
+    machine's regenerated dataset, another recording): each dataset gets its own column ``bmil [data 1a2b3c4d]``.
+    Runs that predate the hash count as an unknown dataset and are split off only when the cell has several."""
+    by = defaultdict(set)
+    for r in runs:
+        r["base_algo"] = r["algo"]
+        if r["demos_sha256"]:
+            by[(r["task"], r["algo"])].add(r["demos_sha256"])
+    for r in runs:
+        if len(by[(r["task"], r["base_algo"])]) > 1:
+            r["algo"] = f"{r['base_algo']} [data {r['demos_sha256'][:8] if r['demos_sha256'] else 'unknown'}]"
+
+
+def _datasets(runs: list[dict]) -> list[str]:
+    """Which dataset each cell's runs trained on, and a note where a cell had to be split."""
+    cells = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        cells[(r["task"], r["base_algo"])][r["demos_sha256"]].append(r["seed"])
+    if not any(h for c in cells.values() for h in c):
+        return []
+    lines = ["## Datasets", "", "The demonstrations each run trained on, by content hash (`bmil demos info TASK` "
+             "prints it; runs before the hash was recorded show `unknown`):", "",
+             "| task | algo | dataset sha256 | seeds |", "|---|---|---|---|"]
+    notes = []
+    for (task, algo), hashes in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][1])):
+        for h, seeds in sorted(hashes.items(), key=lambda kv: kv[0] or ""):
+            lines.append(f"| {task} | {algo} | {h[:16] if h else 'unknown'} | {', '.join(map(str, sorted(seeds)))} |")
+        if len([h for h in hashes if h]) > 1:
+            notes.append(f"- **{algo} on {task} trained on {len([h for h in hashes if h])} different datasets**: its "
+                         f"runs are reported in separate columns, one per dataset (`[data <hash>]`); a dataset "
+                         f"regenerated on another machine differs from the shipped one.")
+    return lines + ([""] + notes if notes else []) + [""]
 
 
 def _steps(n: int) -> str:
@@ -84,15 +172,32 @@ def _finals(runs):
     return by
 
 
+def _metrics(run: dict) -> dict | None:
+    """A run's metrics.csv columns (read once), or None when it has none or cannot be read (named on stderr)."""
+    if "metrics" not in run:
+        path = Path(run["dir"]) / "metrics.csv"
+        run["metrics"] = None
+        if path.exists():
+            try:
+                c = _read(path)
+                if "agent_steps" not in c:
+                    raise ValueError("no agent_steps column")
+                run["metrics"] = c
+            except (OSError, UnicodeDecodeError, csv.Error, TypeError, ValueError) as e:
+                # a truncated last row reads as missing fields (None), hence TypeError
+                _warn(f"{path}: unreadable metrics ({type(e).__name__}: {e}); its run's curves and "
+                      f"discriminator statistics are left out")
+    return run["metrics"]
+
+
 def _eval_near(run: dict, budget: float):
     """A run's return at about ``budget`` agent steps: its final evaluation if it ran that long (or
     less), else the periodic evaluation (stochastic policy) nearest to the budget."""
     if run["summary"]["agent_steps"] <= budget:
         return run["summary"]["final_return_mean"]
-    path = Path(run["dir"]) / "metrics.csv"
-    if not path.exists():
+    c = _metrics(run)
+    if c is None:
         return None
-    c = _read(path)
     pts = [(abs(s - budget), v) for s, v in zip(c.get("agent_steps", []), c.get("eval_return_stochastic", []))
            if np.isfinite(v)]
     return min(pts)[1] if pts else None
@@ -130,11 +235,10 @@ def _discriminator(runs, tasks, algos) -> list[str]:
         for algo in algos:
             per_run = []
             for r in runs:
-                path = Path(r["dir"]) / "metrics.csv"
-                if r["task"] != task or r["algo"] != algo or r["summary"] is None or not path.exists():
+                if r["task"] != task or r["algo"] != algo or r["summary"] is None:
                     continue
-                c = _read(path)
-                if not all(k in c for k in cols):
+                c = _metrics(r)
+                if c is None or not all(k in c for k in cols):
                     continue
                 n = len(c[cols[0]])
                 tail = slice(n - max(1, n // 10), n)  # the last 10% of logged updates
@@ -161,8 +265,8 @@ def _curves(runs, tasks, algos, out: Path) -> Path:
         for algo in algos:
             series = []
             for r in runs:
-                if r["task"] == task and r["algo"] == algo and (r["dir"] / "metrics.csv").exists():
-                    c = _read(r["dir"] / "metrics.csv")
+                c = _metrics(r) if r["task"] == task and r["algo"] == algo else None
+                if c is not None and "train_return" in c:
                     x, y = np.asarray(c["agent_steps"]), np.asarray(c["train_return"])
                     m = np.isfinite(y)
                     if m.sum() >= 2:
@@ -225,8 +329,8 @@ def _aggregate(finals, tasks, algos, out: Path):
 
 def write_report(paths: list[str | Path], out: str | Path) -> Path:
     out = Path(out)
+    runs, missing = collect(paths)  # before anything is written: a wrong folder is an error
     out.mkdir(parents=True, exist_ok=True)
-    runs, missing = collect(paths)
     finals = _finals(runs)
     tasks = sorted({r["task"] for r in runs})
     algos = sorted({r["algo"] for r in runs}, key=lambda a: (a != "bmil", a))
@@ -234,6 +338,7 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
              "", f"{len(runs)} runs found, {sum(r['summary'] is not None for r in runs)} finished.", ""]
     if missing:
         lines += ["## Missing or unfinished runs", ""] + [f"- {m}" for m in missing] + [""]
+    lines += _datasets(runs)
     lines += ["## Final returns", "",
               "Mean +- std over seeds of each run's final evaluation (stochastic policy, true task return); "
               "in brackets the paper's number (10M paper timesteps = 7.5M agent steps; 5 seeds). "
@@ -277,9 +382,10 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
             cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.3f}" if s else "-")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     lines += _discriminator(runs, tasks, algos)
-    curves = _curves(runs, tasks, algos, out)
-    lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
-              "", f"![learning curves]({curves.name})", ""]
+    if tasks:
+        curves = _curves(runs, tasks, algos, out)
+        lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
+                  "", f"![learning curves]({curves.name})", ""]
     rows, agg = _aggregate(finals, tasks, algos, out)
     if rows and max(len(v) for v in finals.values()) * len(tasks) < 3:
         lines += ["## Aggregate over tasks", "", "Skipped: confidence intervals need at least 3 runs per algorithm.", ""]

@@ -2,7 +2,9 @@
 
 Every run is a ``bmil train ... --resume`` subprocess writing into its own folder, so a
 sweep is resumable: finished runs (``summary.json``) are skipped, interrupted ones resume
-from their checkpoint, and a failed run is reported without stopping the others.
+from their checkpoint, and a failed run is reported without stopping the others. A sweep
+holds the lock of its ``--out`` folder while it runs, so a second sweep into the same folder
+is refused before it starts anything.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from pathlib import Path
 
 from bmil.algos.presets import PRESETS
 from bmil.envs import parse_task
-from bmil.utils.io import git_commit, read_json, write_json
+from bmil.utils.io import git_commit, read_json, remove_stale_tmp, write_json
+from bmil.utils.lock import FolderLock
 
 
 @dataclass
@@ -150,17 +153,24 @@ def _line(i: int, n: int, r: dict) -> str:
 def sweep(specs: list[RunSpec], out: str | Path, backend: str = "local", workers: int = 2, address: str | None = None,
           cpus_per_run: float = 1.0) -> list[dict]:
     out = Path(out)
+    if backend not in ("local", "ray"):
+        raise ValueError(f"unknown backend {backend!r}; known: local, ray")
+    with FolderLock(out):  # held until every run has ended; refused at once when another sweep holds it
+        return _sweep(specs, out, backend, workers, address, cpus_per_run)
+
+
+def _sweep(specs, out: Path, backend: str, workers: int, address: str | None, cpus_per_run: float) -> list[dict]:
+    for p in remove_stale_tmp(out):  # safe under the lock: no other writer in this folder
+        print(f"sweep: removed {p}, left by a writer that was killed")
     manifest = {"runs": [asdict(s) for s in specs], "backend": backend, "commit": git_commit()}
-    write_json(out / "sweep.json", manifest)
+    write_json(out / "sweep.json", manifest)  # atomic
     todo = [s for s in specs if s.status() != "done"]
     print(f"sweep: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run ({backend})")
     skipped = [{"out": s.out, "status": "skipped (done)", "returncode": 0, "seconds": 0.0} for s in specs if s.status() == "done"]
     if backend == "local":
         results = run_local(todo, workers)
-    elif backend == "ray":
-        results = run_ray(todo, address, cpus_per_run, num_cpus=workers if not address else None)
     else:
-        raise ValueError(f"unknown backend {backend!r}; known: local, ray")
+        results = run_ray(todo, address, cpus_per_run, num_cpus=workers if not address else None)
     results = skipped + results
     manifest["results"] = results
     write_json(out / "sweep.json", manifest)
