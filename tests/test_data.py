@@ -142,6 +142,7 @@ def test_cli_demos_info_json():
                          capture_output=True, text=True, check=True).stdout
     info = json.loads(out[out.index("{"):])
     assert info["episodes"] == 50 and info["obs_dim"] == 2 and info["full_obs_dim"] == 4
+    assert info["sha256"] == load_file(shipped_path(TASK)).content_hash()
     assert info["return_mean"] >= 950
 
 
@@ -151,9 +152,12 @@ def test_cli_unknown_task_is_a_clear_error():
 
 
 def test_missing_dataset_is_regenerated_from_the_shipped_expert(tmp_path, monkeypatch, capsys):
-    """Without a shipped dataset (Humanoid's is too large to ship) the first load records the
-    50 seeded episodes into the cache: the same arrays as `bmil demos record`, and a cache left
-    by another expert is replaced, not trusted."""
+    """Without a shipped dataset the first load records the 50 seeded episodes into the cache, and a
+    cache left by another expert is replaced, not trusted.
+
+    The regenerated arrays equal the shipped ones only on the machine that recorded them: the
+    expert's actions come from torch and the states from MuJoCo, whose float results depend on the
+    CPU's instruction set. So this compares what holds on any CPU."""
     from bmil.data.dataset import cache_dir
     from bmil.envs import parse_task
     from bmil.experts.train import expert_fingerprint
@@ -166,7 +170,18 @@ def test_missing_dataset_is_regenerated_from_the_shipped_expert(tmp_path, monkey
     d = load_demos(TASK)
     assert "came from another expert (0123456789abcdef" in capsys.readouterr().out
     assert d.num_episodes == 50 and d.metadata["expert_sha256"] == expert_fingerprint(TASK)
-    np.testing.assert_array_equal(d.observations, shipped.observations)
-    np.testing.assert_array_equal(d.actions, shipped.actions)
+    np.testing.assert_array_equal(d.episode_seeds, shipped.episode_seeds)
+    assert d.observations.shape == shipped.observations.shape and d.actions.shape == shipped.actions.shape
+    # Every InvertedPendulum episode of this expert reaches the 1000-step time limit with reward exactly 1 per
+    # step, so lengths, ends and returns do not depend on rounding.
+    ends = np.cumsum(d.episode_lengths) - 1
+    assert (d.episode_lengths == 1000).all() and d.truncations[ends].all() and not d.terminations.any()
+    np.testing.assert_array_equal(d.episode_returns, shipped.episode_returns)
+    # The states and actions do. Regenerated with torch on another instruction set (ATEN_CPU_CAPABILITY=default),
+    # 96% of the observation entries differ from the shipped ones, by at most 5.9e-4, the actions by at most
+    # 1.2e-3 (docs/guarantees.md); the issue's AMD machine measured 6.6e-4. The balanced pole does not amplify
+    # them, so 5e-3 and 1e-2 leave a margin of 7-8x while a different policy or seed would fail.
+    np.testing.assert_allclose(d.observations, shipped.observations, rtol=0, atol=5e-3)
+    np.testing.assert_allclose(d.actions, shipped.actions, rtol=0, atol=1e-2)
     load_demos(TASK)  # now current: read, not recorded again
     assert "regenerating" not in capsys.readouterr().out

@@ -282,8 +282,9 @@ def check_against_task(demos: Demonstrations, *, full_obs_dim: int, act_low, act
         demos = demos.select(np.flatnonzero(L >= min_length))
     ones = np.flatnonzero(demos.episode_lengths == 1)
     if len(ones):
-        _warn(f"{source}: {len(ones)} of {demos.num_episodes} episodes have a single step (a reset and one "
-              f"transition), kept: {_list_episodes(ones, demos.episode_lengths)}")
+        _warn(f"{source}: {len(ones)} of {demos.num_episodes} episodes {'has' if len(ones) == 1 else 'have'} a single "
+              f"step (a reset and one transition): {_list_episodes(ones, demos.episode_lengths)}; kept here, while "
+              f"training drops episodes shorter than its longest prediction horizon + 1")
     return demos
 
 

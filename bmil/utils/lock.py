@@ -52,7 +52,10 @@ def _describe(h: dict) -> str:
 
 
 class FolderLock:
-    """``with FolderLock(folder):`` or ``lock.acquire()`` ... ``lock.release()``."""
+    """``with FolderLock(folder):`` or ``lock.acquire()`` ... ``lock.release()``.
+
+    Without a release the lock is held until the process exits, even when the object is gone:
+    its file descriptor is deliberately not closed by garbage collection."""
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
@@ -114,7 +117,3 @@ class FolderLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
-
-    def __del__(self):
-        if getattr(self, "_fd", None) is not None:
-            os.close(self._fd)  # closing drops the flock
