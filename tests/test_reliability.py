@@ -108,7 +108,7 @@ def test_length_one_episodes_are_reported_and_short_ones_dropped(ip, capsys):
     assert kept is d and "episode 3 (1 step); kept here" in capsys.readouterr().err
     kept = check_against_task(d, **space, source="demo.npz", min_length=5)
     err = capsys.readouterr().err
-    assert "demo.npz: dropped 1 of 5 episodes shorter than the 5 steps needed" in err and "episode 3 (1 step)" in err
+    assert "demo.npz: dropped 1 of 5 episodes shorter than the 5 steps needed (the other 4 are used): episode 3 (1 step)" in err
     assert kept.num_episodes == 4 and list(kept.episode_lengths) == [50] * 4
     np.testing.assert_array_equal(kept.observations[-51:], d.observations[-51:])
     with pytest.raises(DatasetError, match=r"all 3 episodes are shorter than the 2 steps needed"):

@@ -275,10 +275,10 @@ def check_against_task(demos: Demonstrations, *, full_obs_dim: int, act_low, act
     short = np.flatnonzero(L < min_length)
     if len(short) == len(L):
         raise DatasetError(f"{source}: all {len(L)} episodes are shorter than the {min_length} steps needed "
-                           f"(longest: {int(L.max())} steps)")
+                           f"(the longest has {int(L.max())})")
     if len(short):
-        _warn(f"{source}: dropped {len(short)} of {len(L)} episodes shorter than the {min_length} steps needed, "
-              f"training uses the other {len(L) - len(short)}: {_list_episodes(short, L)}")
+        _warn(f"{source}: dropped {len(short)} of {len(L)} episodes shorter than the {min_length} steps needed "
+              f"(the other {len(L) - len(short)} are used): {_list_episodes(short, L)}")
         demos = demos.select(np.flatnonzero(L >= min_length))
     ones = np.flatnonzero(demos.episode_lengths == 1)
     if len(ones):

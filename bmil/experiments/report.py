@@ -47,10 +47,11 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             raise FileNotFoundError(f"no such folder: {root}")
         if not root.is_dir():
             raise ValueError(f"{root} is not a folder; pass run or sweep folders")
+    empty = []
     for root in roots:
         configs, manifests = sorted(root.rglob("config.json")), sorted(root.rglob("sweep.json"))
         if not configs and not manifests:
-            _warn(f"no runs under {root} (no config.json found)")
+            empty.append(root)
         for cfgp in configs:
             d = cfgp.parent.resolve()
             if d in seen:
@@ -90,6 +91,8 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
         raise ValueError(f"no runs under {where} (no config.json found)")
     if not runs and skipped:
         raise ValueError(f"no readable runs under {where}: {skipped} skipped (see the warnings above)")
+    for root in empty:  # beside folders that have runs
+        _warn(f"no runs under {root} (no config.json found)")
     _split_datasets(runs)
     _split_budgets(runs)
     missing = sorted(set(missing))
