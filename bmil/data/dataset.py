@@ -50,7 +50,7 @@ REQUIRED = ("observations", "actions", "rewards", "terminations", "truncations",
 ARRAYS = REQUIRED[:-1]  # the content: what content_hash() covers, in this order
 STATE_ARRAYS = ("obs_state", "obs_residual", "obs_kept_index", "obs_kept_value")  # instead of observations, version 2
 # A policy squashed into the action space (SB3: low + (tanh(u) + 1) / 2 * (high - low)) can overshoot a bound
-# by float rounding; anything within this relative distance of the bound counts as inside.
+# by float rounding; anything within this distance (times the bound, when that exceeds 1) counts as inside.
 ACTION_TOLERANCE = 1e-6
 CLIP_HINT = ("fix the data, or clip it to the action space on load: `--clip-actions` (bmil demos info/export/import) "
              "or the config field demos_clip_actions=true (bmil train)")
@@ -170,7 +170,7 @@ class Demonstrations:
         meta["format_version"] = STORAGES[storage]
         if storage != "full":
             extra, info = state_storage.encode(self.observations, self.actions, self.episode_lengths,
-                                               self.episode_seeds, self.metadata["env_id"])
+                                               self.metadata["env_id"])
             del arrays["observations"]
             arrays.update(extra)
             meta.update(storage=storage, storage_info=info, content_sha256=self.content_hash())
@@ -255,7 +255,8 @@ def check_against_task(demos: Demonstrations, *, full_obs_dim: int, act_low, act
     above, below = a > high + tol, a < low - tol
     outside = above | below
     if outside.any():
-        n, episodes = int(outside.sum()), np.unique(_episode_step_rows(np.flatnonzero(outside.any(1)), demos))
+        n = int(outside.sum())
+        episodes = np.unique(np.searchsorted(demos._act_starts(), np.flatnonzero(outside.any(1)), side="right") - 1)
         if not clip_actions:
             row, j = (int(v) for v in np.argwhere(outside)[0])
             ep, t = _episode_step(row, demos._act_starts())
@@ -286,11 +287,6 @@ def check_against_task(demos: Demonstrations, *, full_obs_dim: int, act_low, act
               f"step (a reset and one transition): {_list_episodes(ones, demos.episode_lengths)}; kept here, while "
               f"training drops episodes shorter than its longest prediction horizon + 1")
     return demos
-
-
-def _episode_step_rows(rows: np.ndarray, demos: Demonstrations) -> np.ndarray:
-    """The episode of each action row."""
-    return np.searchsorted(demos._act_starts(), rows, side="right") - 1
 
 
 def _first_nonfinite(arr: np.ndarray, starts: np.ndarray) -> tuple[int, int]:
@@ -357,8 +353,7 @@ def _decode(path: Path, arrays: dict, meta: dict) -> np.ndarray:
     print(f"{path}: recomputing the observations from the stored MuJoCo states (once; cached in {cached.parent})",
           file=sys.stderr)
     try:
-        obs = state_storage.decode(arrays, arrays["actions"], arrays["episode_lengths"],
-                                   arrays["episode_seeds"], meta["env_id"])
+        obs = state_storage.decode(arrays, arrays["actions"], arrays["episode_lengths"], meta["env_id"])
     except (KeyError, ValueError, gym.error.Error) as e:
         raise DatasetError(f"{path}: cannot recompute the observations of this {meta.get('storage')} file "
                            f"({type(e).__name__}: {e})") from e

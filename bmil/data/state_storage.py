@@ -2,7 +2,7 @@
 
 A Gymnasium v5 MuJoCo observation starts with the state (``qpos`` without the skipped root
 coordinates, then ``qvel``) and may go on with quantities the simulator derives from it:
-Humanoid's ``cinert``, ``cvel``, ``qfrc_actuator`` and ``cfrc_ext`` are 300 of its 348 floats
+Humanoid's ``cinert``, ``cvel``, ``qfrc_actuator`` and ``cfrc_ext`` are 303 of its 348 floats
 and most of its file. This storage keeps the state columns as they are and, for the derived
 columns, only the difference in units in the last place (ulp) between the recorded value and
 the value recomputed by re-simulating the step from the previous row's state and the recorded
@@ -39,8 +39,8 @@ def state_layout(env: gym.Env) -> tuple[int, int]:
     return skipped, structure["qpos"] + structure["qvel"]
 
 
-def recompute(env_id: str, observations: np.ndarray, actions: np.ndarray, episode_lengths: np.ndarray,
-              episode_seeds: np.ndarray) -> tuple[np.ndarray, int]:
+def recompute(env_id: str, observations: np.ndarray, actions: np.ndarray,
+              episode_lengths: np.ndarray) -> tuple[np.ndarray, int]:
     """The derived observation columns recomputed from each previous row's state and action (zeros at episode
     starts, which have no previous row), and the number of state columns."""
     env = gym.make(env_id)
@@ -53,9 +53,10 @@ def recompute(env_id: str, observations: np.ndarray, actions: np.ndarray, episod
             return out, s
         qpos = np.zeros(nq)
         so = sa = 0
-        for T, seed in zip(episode_lengths, episode_seeds):
-            # a fresh MjData per episode, as in the recording (the contact solver warm-starts from the last step)
-            env.reset(seed=int(seed))
+        for T in episode_lengths:
+            # reset MjData per episode, as in the recording (the contact solver warm-starts from the last step);
+            # set_state then replaces the reset's random state, so the seed does not matter
+            env.reset(seed=0)
             for t in range(1, int(T) + 1):
                 prev = observations[so + t - 1].astype(np.float64)
                 qpos[skipped:] = prev[:nq - skipped]
@@ -103,10 +104,10 @@ def _unzigzag(z: np.ndarray) -> np.ndarray:
     return (z >> 1) ^ -(z & 1)
 
 
-def encode(observations: np.ndarray, actions: np.ndarray, episode_lengths: np.ndarray, episode_seeds: np.ndarray,
+def encode(observations: np.ndarray, actions: np.ndarray, episode_lengths: np.ndarray,
            env_id: str) -> tuple[dict, dict]:
     """Arrays that replace ``observations`` in the file, and what the metadata records about them."""
-    comp, s = recompute(env_id, observations, actions, episode_lengths, episode_seeds)
+    comp, s = recompute(env_id, observations, actions, episode_lengths)
     rec = np.ascontiguousarray(observations[:, s:], np.float32)
     diff = _ordered(rec) - _ordered(comp)
     # A value whose recomputation lands far away (a contact that appears one step later, a sign flip) would
@@ -126,14 +127,13 @@ def encode(observations: np.ndarray, actions: np.ndarray, episode_lengths: np.nd
     return arrays, info
 
 
-def decode(arrays: dict, actions: np.ndarray, episode_lengths: np.ndarray, episode_seeds: np.ndarray,
-           env_id: str) -> np.ndarray:
+def decode(arrays: dict, actions: np.ndarray, episode_lengths: np.ndarray, env_id: str) -> np.ndarray:
     """The full float32 observations from the stored state and ulp differences."""
     state = unshuffle_bytes(arrays["obs_state"], np.float32)
     diff = _unzigzag(unshuffle_bytes(arrays["obs_residual"], np.uint32))
     obs = np.zeros((len(state), state.shape[1] + diff.shape[1]), np.float32)
     obs[:, :state.shape[1]] = state
-    comp, s = recompute(env_id, obs, actions, episode_lengths, episode_seeds)
+    comp, s = recompute(env_id, obs, actions, episode_lengths)
     if s != state.shape[1]:
         raise ValueError(f"{env_id} has {s} state columns here but the file stores {state.shape[1]}")
     derived = _from_ordered(_ordered(comp) + diff)
