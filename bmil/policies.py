@@ -20,19 +20,14 @@ import time
 import zipfile
 from pathlib import Path
 
-from bmil.data.dataset import cache_path, shipped_path
+from bmil.data.dataset import cache_path, check_against_task, shipped_path, task_space
 from bmil.data.record import LoadedPolicy, record
 from bmil.envs import make_env, parse_task
 from bmil.experts.train import (ALGORITHMS, algo_class, default_config, expert_metadata, file_fingerprint,
                                 load_policy, run_algorithm, shipped_expert)
 from bmil.utils.io import read_json
 
-try:  # the policy object of trained bmil runs
-    from bmil.algos.policy import BMILPolicy
-except ModuleNotFoundError as e:
-    if e.name != "bmil.algos.policy":
-        raise
-    BMILPolicy = None
+from bmil.algos.policy import BMILPolicy
 
 KINDS = ("an expert folder (expert.json with policy.pt or best_policy.pt), an SB3 policy file (.pt), "
          "an SB3 model (.zip), or a trained bmil run (its folder or model.pt)")
@@ -120,9 +115,6 @@ def _sb3_zip(path: Path, task: str, algo: str | None) -> LoadedPolicy:
 
 
 def _bmil_run(path: Path, task: str) -> LoadedPolicy:
-    if BMILPolicy is None:
-        raise ValueError(f"--policy {path}: loading a trained bmil run needs bmil.algos.policy, "
-                         f"which this version of bmil lacks")
     policy = BMILPolicy.load(path)
     if _base(policy.task) != _base(task):
         raise ValueError(f"--policy {path} was trained on {policy.task}, a view of {_base(policy.task)}, "
@@ -150,10 +142,11 @@ def _check_fits(loaded: LoadedPolicy, source) -> None:
 
 def record_demos(task: str, policy: str | Path | None = None, episodes: int = 50, seed: int = 0,
                  out: str | Path | None = None, ship: bool = False, stochastic: bool = False,
-                 algo: str | None = None) -> Path:
+                 algo: str | None = None, storage: str = "full") -> Path:
     """Record ``episodes`` seeded episodes of a policy (see :func:`resolve_policy`; default: the
     shipped expert) into ``out`` (default: the cache, where ``load_demos`` finds it). ``ship``
-    writes into the package instead, for the suite's tasks only. Returns the path written."""
+    writes into the package instead, for the suite's tasks only; ``storage`` is the file layout
+    (``Demonstrations.save``). Returns the path written."""
     spec, _ = parse_task(task)
     if ship and out is not None:
         raise ValueError("give --out or --ship, not both")
@@ -164,11 +157,13 @@ def record_demos(task: str, policy: str | Path | None = None, episodes: int = 50
     loaded = resolve_policy(policy, task, algo)
     t0 = time.time()
     d = record(loaded, episodes, seed, deterministic=not stochastic)
-    d.save(path)
+    d = check_against_task(d, **task_space(task), source="recorded data")
+    d.save(path, storage=storage)
     kind = "stochastic" if stochastic else "deterministic"
     print(f"recorded {episodes} {kind} episodes of {spec.name} from {d.metadata['policy']}: return "
           f"{d.episode_returns.mean():.1f} +- {d.episode_returns.std():.1f}, {d.num_steps} steps, "
-          f"{time.time() - t0:.0f} s -> {path}")
+          f"{time.time() - t0:.0f} s -> {path} ({path.stat().st_size / 1e6:.1f} MB, content sha256 "
+          f"{d.content_hash()[:12]})")
     if out is None and not ship and shipped_path(task).exists():
         print(f"note: training reads the shipped dataset {shipped_path(task)} first; "
               f"train on this one with `bmil train --demos {path}`")

@@ -4,37 +4,49 @@ from __future__ import annotations
 
 import json
 
+from bmil.algos.config import TrainConfig, agent_steps_for, get_field, set_value, validate
+from bmil.algos.evaluation import run_episodes
+from bmil.algos.policy import BMILPolicy
+from bmil.algos.presets import list_presets, make_config, override
+from bmil.algos.trainer import Trainer
+from bmil.experiments.plots import plot_run
+
+
+def _flag_fields(args, cfg) -> dict[str, object]:
+    """The config fields the command's own flags set (field -> value), for the --set agreement check."""
+    fields = {"run.eval_every": args.eval_every, "run.eval_episodes": args.eval_episodes, "run.device": args.device,
+              "run.threads": args.threads, "demos_path": args.demos}
+    if args.no_progress:
+        fields["run.progress"] = False
+    if args.timesteps is not None and args.paper_timesteps is not None:
+        raise ValueError("give --timesteps (agent steps) or --paper-timesteps, not both")
+    if args.paper_timesteps is not None:
+        fields["run.timesteps"] = agent_steps_for(args.paper_timesteps, cfg)
+    elif args.timesteps is not None:
+        fields["run.timesteps"] = args.timesteps
+    return {k: v for k, v in fields.items() if v is not None}
+
 
 def cmd_train(args) -> None:
-    from bmil.algos.config import agent_steps_for
-    from bmil.algos.presets import make_config, override
-    from bmil.algos.trainer import Trainer
-
-    cfg = make_config(args.algo, args.task, args.seed, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                      device=args.device, threads=args.threads, progress=not args.no_progress)
-    cfg.demos_path = args.demos
-    override(cfg, args.set)
-    if args.paper_timesteps is not None:
-        cfg.run.timesteps = agent_steps_for(args.paper_timesteps, cfg)
-    elif args.timesteps is not None:
-        cfg.run.timesteps = args.timesteps
+    cfg = make_config(args.algo, args.task, args.seed)
+    override(cfg, args.set)  # converts and checks every value before anything starts
+    flags = _flag_fields(args, cfg)
+    given = TrainConfig.from_dict(cfg.to_dict())
+    for key, value in flags.items():
+        set_value(given, key, value)
+    for a in args.set:  # a flag and a --set of the same field must agree
+        key = a.partition("=")[0].strip()
+        if key in flags and get_field(cfg, key) != get_field(given, key):
+            raise ValueError(f"--set {a} and the command's flag for {key} ({flags[key]!r}) disagree; give one of them")
+    cfg = validate(given)
     out = args.out or f"runs/{cfg.algo}/{cfg.task}/seed{cfg.seed}"
-    tr = Trainer(cfg, out)
-    summary = tr.train(resume=args.resume)
+    summary = Trainer(cfg, out).train(resume=args.resume, redo_final=args.redo_final)
     if summary:
         print(f"logs: {out}/metrics.csv, TensorBoard: tensorboard --logdir {out}/tb, summary: {out}/summary.json")
-        try:
-            from bmil.experiments.plots import plot_run
-
-            print(f"plot: {plot_run(out)}")
-        except ImportError:
-            pass
+        print(f"plot: {plot_run(out)}")
 
 
 def cmd_eval(args) -> None:
-    from bmil.algos.evaluation import run_episodes
-    from bmil.algos.policy import BMILPolicy
-
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     policy = BMILPolicy.load(args.run)
@@ -48,8 +60,6 @@ def cmd_eval(args) -> None:
 
 
 def cmd_algos(args) -> None:
-    from bmil.algos.presets import list_presets
-
     rows = list_presets()
     if args.json:
         print(json.dumps(rows, indent=2))
@@ -67,7 +77,9 @@ def add_commands(sub) -> None:
     s.add_argument("--paper-timesteps", type=int, default=None,
                    help="the paper's timesteps, which counted expert streams too (10M = 7.5M agent steps)")
     s.add_argument("--out", default=None, help="run folder (default runs/ALGO/TASK/seedN)")
-    s.add_argument("--resume", action="store_true")
+    s.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    s.add_argument("--redo-final", action="store_true",
+                   help="with --resume on a finished run: redo its final evaluation, rewriting summary.json and model.pt")
     s.add_argument("--demos", default=None, help="dataset file (default: the shipped or cached one)")
     s.add_argument("--eval-every", type=int, default=None)
     s.add_argument("--eval-episodes", type=int, default=None)

@@ -324,8 +324,8 @@ def parse_text(cls, name: str, text: str, label: str):
     return check_value(cls, name, value, label)
 
 
-def set_field(cfg: "TrainConfig", key: str, text: str) -> None:
-    """Apply one ``section.field=value`` assignment (``--set``), converting and checking the value."""
+def _field(cfg: "TrainConfig", key: str):
+    """(dataclass, object holding the field, field name) of a 'section.field' or top-level key."""
     sec, _, name = key.partition(".")
     if sec in TrainConfig.SECTIONS and name:
         cls, obj = _section_class(sec), getattr(cfg, sec)
@@ -337,7 +337,24 @@ def set_field(cfg: "TrainConfig", key: str, text: str) -> None:
         known = ", ".join(TrainConfig.SECTIONS)
         raise ConfigError(f"unknown config field {key!r}; fields are section.field with section one of {known} "
                           f"(e.g. model.window, rollout.num_envs), or seed / demos_path / demos_clip_actions")
+    return cls, obj, name
+
+
+def set_field(cfg: "TrainConfig", key: str, text: str) -> None:
+    """Apply one ``section.field=value`` assignment (``--set``), converting and checking the value."""
+    cls, obj, name = _field(cfg, key)
     setattr(obj, name, parse_text(cls, name, text, key))
+
+
+def set_value(cfg: "TrainConfig", key: str, value) -> None:
+    """Set a field from a Python value (e.g. a command-line flag), checked against the field's type."""
+    cls, obj, name = _field(cfg, key)
+    setattr(obj, name, check_value(cls, name, value, key))
+
+
+def get_field(cfg: "TrainConfig", key: str):
+    _, obj, name = _field(cfg, key)
+    return getattr(obj, name)
 
 
 def validate(cfg: "TrainConfig") -> "TrainConfig":

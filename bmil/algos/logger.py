@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 from torch.utils.tensorboard import SummaryWriter
+
+from bmil.utils.io import atomic_write
 from tqdm import tqdm
 
 EVAL_FIELDS = ("eval_return_stochastic", "eval_return_deterministic")
@@ -35,21 +37,25 @@ class RunLogger:
             rows = list(csv.DictReader(f))
         fields = list(rows[0].keys()) if rows else None
         kept = [row for row in rows if int(row["update"]) <= update]
-        with open(self.csv_path, "w", newline="") as f:
-            if fields:
-                w = csv.DictWriter(f, fields)
-                w.writeheader()
-                w.writerows(kept)
+        self._rewrite(fields, kept)
         return fields
+
+    def _rewrite(self, fields, rows) -> None:
+        """metrics.csv replaced atomically: a kill mid-way keeps the old file, never half of one."""
+        def write(tmp: Path):
+            with open(tmp, "w", newline="") as f:
+                if fields:
+                    w = csv.DictWriter(f, fields, restval="")
+                    w.writeheader()
+                    w.writerows(rows)
+
+        atomic_write(self.csv_path, write)
 
     def _widen(self, new: list) -> None:
         with open(self.csv_path) as f:
             rows = list(csv.DictReader(f))
         self.fields = [k for k in self.fields if k not in EVAL_FIELDS] + new + list(EVAL_FIELDS)
-        with open(self.csv_path, "w", newline="") as f:
-            w = csv.DictWriter(f, self.fields, restval="")
-            w.writeheader()
-            w.writerows(rows)
+        self._rewrite(self.fields, rows)
 
     def advance(self, n: int) -> None:
         self.bar.update(n)

@@ -173,7 +173,7 @@ class BMILPolicy:
             state, episode_start = self.initial_state(n), np.ones(n, np.float32)
         elif episode_start is None:
             episode_start = np.zeros(n, np.float32)
-        episode_start = np.broadcast_to(np.asarray(episode_start, np.float32).reshape(-1), (n,))
+        episode_start = np.broadcast_to(np.asarray(episode_start, np.float32).reshape(-1), (n,)).copy()
         actions, state, _ = self.step(obs, state, episode_start, deterministic)
         return (actions[0] if single else actions), state
 

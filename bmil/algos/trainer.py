@@ -41,7 +41,8 @@ from bmil.envs import parse_task
 from bmil.experts.demos import load_or_record_demos
 from bmil.envs.vector import make_vector_env
 from bmil.nets.model import BMILModel
-from bmil.utils.io import git_commit, write_json
+from bmil.utils.io import git_commit, remove_stale_tmp, write_json
+from bmil.utils.lock import FolderLock
 
 CKPT = checkpoint.CKPT
 
@@ -94,17 +95,21 @@ class Trainer:
 
     def _load_demos(self) -> None:
         """The demonstrations, cut to the agent's view."""
-        cfg, r = self.cfg, self.cfg.rollout
+        cfg, r, m = self.cfg, self.cfg.rollout, self.cfg.model
         _, view = parse_task(cfg.task)
-        demos = load_or_record_demos(cfg.task, path=cfg.demos_path)
+        # every expert episode must hold the method's longest regularizer window
+        horizons = m.horizons() if m.belief != "none" and m.reg_terms else [1]
+        demos = load_or_record_demos(cfg.task, path=cfg.demos_path, min_length=max(horizons) + 1,
+                                     clip_actions=cfg.demos_clip_actions)
         n = min(r.num_demos, demos.num_episodes)
         if n < r.num_demos:
             print(f"the dataset holds {demos.num_episodes} episodes, fewer than rollout.num_demos={r.num_demos}: "
                   f"training on all {demos.num_episodes}")
-        eps = demos.view(cfg.task, n=n) if view is not None else demos.episodes(n=n)
+        demos = demos.select(range(n)) if n < demos.num_episodes else demos
+        eps = demos.view(cfg.task) if view is not None else demos.episodes()
         self.demos = [(e["obs"].astype(np.float32), e["actions"].astype(np.float32)) for e in eps]
         self.expert_return = float(np.mean([e["return"] for e in eps]))
-        self.demos_sha256 = None
+        self.demos_sha256 = demos.content_hash()  # of the episodes trained on
         if self.demos[0][0].shape[1] != self.obs_dim:
             raise ValueError(f"demonstrations have observations of size {self.demos[0][0].shape[1]} "
                              f"but task {cfg.task} observes {self.obs_dim}")
@@ -218,11 +223,17 @@ class Trainer:
         self.collector.reset(seed=self.cfg.seed * 1000 + 7919 * self.updates, update_stats=False)
 
     # ---------------------------------------------------------------- the loop
-    def train(self, resume: bool = False) -> dict:
+    def train(self, resume: bool = False, redo_final: bool = False) -> dict:
         """Train to run.timesteps (resuming from the folder's checkpoint with ``resume``); returns the
-        summary, or {} when stopped early by SIGTERM / Ctrl-C (a checkpoint is written first)."""
+        summary, or {} when stopped early by SIGTERM / Ctrl-C (a checkpoint is written first).
+        One process at a time writes a run folder (``FolderLock``)."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        with FolderLock(self.out):
+            return self._train(resume, redo_final)
+
+    def _train(self, resume: bool, redo_final: bool) -> dict:
         run = self.cfg.run
-        resumed = self._start(resume)
+        resumed = self._start(resume, redo_final)
         log = RunLogger(self.out, run.timesteps, self.progress(), self.agent_steps, run.progress, resumed, self.updates)
         t_start, steps_start, last_ckpt = time.time(), self.progress(), time.time()
         next_eval = (self.progress() // run.eval_every + 1) * run.eval_every if run.eval_every else None
@@ -252,12 +263,19 @@ class Trainer:
             return {}
         return self.finish()
 
-    def _start(self, resume: bool) -> bool:
-        """Refuse to overwrite a run; load its checkpoint when resuming. Returns whether it resumed."""
-        self.out.mkdir(parents=True, exist_ok=True)
+    def _start(self, resume: bool, redo_final: bool) -> bool:
+        """Refuse to overwrite a run or to redo a finished one unasked; load the checkpoint when
+        resuming; clear what a killed writer left. Returns whether it resumed."""
         ck = self.out / CKPT
         if ck.exists() and not resume:
             raise FileExistsError(f"{self.out} already holds a run; pass --resume to continue it or choose another --out")
+        done = self.out / "summary.json"
+        if done.exists() and resume and not redo_final:
+            raise FileExistsError(f"{self.out} holds a finished run (summary.json); nothing was changed. Pass "
+                                  f"--redo-final to redo its final evaluation (rewriting summary.json and model.pt), "
+                                  f"or train a new run in another --out")
+        for tmp in remove_stale_tmp(self.out):
+            print(f"removed {tmp.name}, left by a writer that was killed")
         resumed = resume and ck.exists()
         if resumed:
             self.load_checkpoint(ck)

@@ -23,17 +23,20 @@ def record_expert_demos(task: str, episodes: int = DEMO_EPISODES, seed: int = 0,
     return record(shipped_expert(task), episodes, seed, deterministic=not stochastic)
 
 
-def load_or_record_demos(task: str, path: str | Path | None = None) -> Demonstrations:
+def load_or_record_demos(task: str, path: str | Path | None = None, *, min_length: int = 1,
+                         clip_actions: bool = False) -> Demonstrations:
     """The demonstrations of any task name: ``load_demos(task, path)``, except that a task with a
     shipped expert and no current dataset in the cache gets its 50 seeded episodes recorded from
-    that expert first. An explicit ``path`` is only loaded."""
+    that expert first. An explicit ``path`` is only loaded. ``min_length`` and ``clip_actions``:
+    see ``bmil.data.dataset.check_against_task``."""
+    checks = {"min_length": min_length, "clip_actions": clip_actions}
     if path is not None:
-        return load_demos(task, path=path)
+        return load_demos(task, path=path, **checks)
     spec, _ = parse_task(task)
     p = demos_path(task)
     expert = expert_fingerprint(spec.name)
     if expert is None or p != cache_path(task):  # nothing to record from, or the dataset ships
-        return load_demos(task)
+        return load_demos(task, **checks)
     why, d = None, None
     if not p.exists():
         why = f"no cached demonstrations for {spec.name}"
@@ -48,4 +51,4 @@ def load_or_record_demos(task: str, path: str | Path | None = None) -> Demonstra
         print(f"{why}: regenerating them from the shipped expert into {p}")
         d = record_expert_demos(spec.name, DEMO_EPISODES, seed=0)
         d.save(p)
-    return check_dataset(d, task, p)
+    return check_dataset(d, task, p, **checks)
