@@ -17,9 +17,13 @@ def cmd_sweep(args) -> None:
 
 
 def cmd_report(args) -> None:
+    from bmil.experiments.paper_tables import write_paper_tables
     from bmil.experiments.report import write_report
 
     print(f"report: {write_report(args.runs, args.out)}")
+    if args.paper_tables:
+        cmd = f"bmil report {' '.join(args.runs)} --out {args.out} --paper-tables"
+        print(f"paper tables: {write_paper_tables(args.runs, args.out, cmd)}")
 
 
 def cmd_probe(args) -> None:
@@ -85,6 +89,8 @@ def add_commands(sub) -> None:
     s = sub.add_parser("report", help="Markdown report with tables, learning curves and aggregates")
     s.add_argument("runs", nargs="+", help="run or sweep folders")
     s.add_argument("--out", required=True)
+    s.add_argument("--paper-tables", action="store_true",
+                   help="also write paper-tables.md: Tables 1 and 2 in the paper's layout, beside its numbers")
     s.set_defaults(func=cmd_report)
     s = sub.add_parser("probe", help="R^2 of the hidden state from the belief (or observation), held-out episodes")
     s.add_argument("run")

@@ -20,6 +20,19 @@ def _read(path: Path) -> dict[str, list]:
     return cols
 
 
+def smooth(y, frac: float = 0.05):
+    """A centred moving average over ``frac`` of the series (at least 1 point), NaNs ignored."""
+    import numpy as np
+
+    y = np.asarray(y, float)
+    w = max(1, int(len(y) * frac)) | 1
+    ok = np.isfinite(y)
+    pad = w // 2
+    num = np.convolve(np.pad(np.where(ok, y, 0.0), pad, mode="edge"), np.ones(w), "valid")
+    den = np.convolve(np.pad(ok.astype(float), pad, mode="edge"), np.ones(w), "valid")
+    return np.where(den > 0, num / np.maximum(den, 1), np.nan)
+
+
 def plot_run(run_dir: str | Path) -> Path:
     """Write training.png: returns, discriminator accuracy and every loss term vs agent steps."""
     import matplotlib
@@ -35,7 +48,10 @@ def plot_run(run_dir: str | Path) -> Path:
     if not np.nanmax(x, initial=0) and "bc_samples" in c:  # behavioural cloning takes no agent steps
         x, xlabel = np.asarray(c["bc_samples"]), "expert transitions"
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-    ax[0].plot(x, c["train_return"], label="training episodes (stochastic)", alpha=0.7)
+    for key, lab in (("train_return", "training episodes (last 10)"), ("paper_return", "the paper's metric")):
+        if key in c:
+            line, = ax[0].plot(x, c[key], alpha=0.2, lw=0.6)
+            ax[0].plot(x, smooth(c[key]), color=line.get_color(), label=f"{lab}, smoothed")
     for key, lab in (("eval_return_stochastic", "eval, stochastic"), ("eval_return_deterministic", "eval, deterministic")):
         y = np.asarray(c.get(key, []))
         m = np.isfinite(y)
@@ -43,16 +59,17 @@ def plot_run(run_dir: str | Path) -> Path:
             ax[0].plot(x[m], y[m], "o-", label=lab)
     ax[0].set(title="true task return", xlabel=xlabel)
     ax[0].legend()
-    ax[1].plot(x, c["disc_acc_agent"], label="D accuracy, agent")
-    ax[1].plot(x, c["disc_acc_expert"], label="D accuracy, expert")
+    for key, lab in (("disc_acc_agent", "D accuracy, agent"), ("disc_acc_expert", "D accuracy, expert")):
+        line, = ax[1].plot(x, c[key], alpha=0.2, lw=0.6)
+        ax[1].plot(x, smooth(c[key]), color=line.get_color(), label=f"{lab}, smoothed")
     ax[1].set(title="discriminator", xlabel=xlabel, ylim=(0, 1.05))
     ax[1].legend()
     for k in c:
         if k.startswith("reg_") or k in ("policy_loss", "value_loss", "disc_loss", "imitation_loss"):
             y = np.asarray(c[k])
             if np.isfinite(y).any():
-                ax[2].plot(x, np.abs(y), label=k, lw=0.8)
-    ax[2].set(title="loss terms (absolute value)", xlabel=xlabel, yscale="log")
+                ax[2].plot(x, smooth(np.abs(y)), label=k, lw=0.8)
+    ax[2].set(title="loss terms (absolute value, smoothed)", xlabel=xlabel, yscale="log")
     ax[2].legend(fontsize=6, ncol=2)
     fig.tight_layout()
     out = run_dir / "training.png"
