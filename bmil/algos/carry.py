@@ -36,31 +36,46 @@ class BeliefCarry:
         return BeliefCarry.unroll_many([self], [obs], [prev_act], [first])
 
     @staticmethod
-    def unroll_many(carries, obs, prev_act, first):
-        """Unroll several groups of streams of one belief module as one batch, the groups
-        concatenated along the stream axis: rows are independent, so this is the same function
-        as one unroll per group, with fewer and larger calls. Returns the beliefs (T, sum B, H)."""
-        belief = carries[0].belief
+    def stage_many(carries, obs, prev_act, first):
+        """Store this window in each carry's history and return the belief's unroll inputs over the
+        stored windows, the groups side by side: (obs, prev_act, state0, first), or None when the
+        histories differ in length (after a resume), which :meth:`unroll_many` handles group by group."""
         for c, o, a, f in zip(carries, obs, prev_act, first):
             c.hist.append((c.state, o, a, f))
-        k, T = len(carries[0].hist), obs[0].shape[0]
-        if any(len(c.hist) != k for c in carries):  # histories of unequal length (after a resume): one by one
-            out = []
-            for c in carries:
-                _, o, a, f = c.hist.pop()  # appended again by the one-group call
-                out.append(BeliefCarry.unroll_many([c], [o], [a], [f]))
-            return torch.cat(out, 1)
+        k = len(carries[0].hist)
+        if any(len(c.hist) != k for c in carries):
+            return None
 
         def cat(field):  # (k * T, sum B, ...): the stored windows in time order, the groups side by side
             return torch.cat([torch.cat([c.hist[j][field] for c in carries], 1) for j in range(k)])
 
-        s0 = cat_states([c.hist[0][0] for c in carries])
-        b, s_end = belief.unroll(cat(1), cat(2), s0, cat(3))
+        return cat(1), cat(2), cat_states([c.hist[0][0] for c in carries]), cat(3)
+
+    @staticmethod
+    def finish_many(carries, s_end) -> None:
+        """Each group's state after the unroll, detached: where the next window starts."""
         i = 0
         for c in carries:
             n = state_rows(c.state)
             c.state = detach_state(slice_state(s_end, i, i + n))
             i += n
+
+    @staticmethod
+    def unroll_many(carries, obs, prev_act, first):
+        """Unroll several groups of streams of one belief module as one batch, the groups
+        concatenated along the stream axis: rows are independent, so this is the same function
+        as one unroll per group, with fewer and larger calls. Returns the beliefs (T, sum B, H)."""
+        T = obs[0].shape[0]
+        staged = BeliefCarry.stage_many(carries, obs, prev_act, first)
+        if staged is None:  # histories of unequal length: one group at a time
+            out = []
+            for c in carries:
+                _, o, a, f = c.hist.pop()  # appended again by the one-group call
+                out.append(BeliefCarry.unroll_many([c], [o], [a], [f]))
+            return torch.cat(out, 1)
+        o, a, s0, f = staged
+        b, s_end = carries[0].belief.unroll(o, a, s0, f)
+        BeliefCarry.finish_many(carries, s_end)
         return b[-T:]
 
     def state_dict(self) -> dict:

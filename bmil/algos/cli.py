@@ -7,9 +7,11 @@ import json
 from bmil.algos.config import TrainConfig, agent_steps_for, get_field, set_value, validate
 from bmil.algos.evaluation import run_episodes
 from bmil.algos.policy import BMILPolicy
+from bmil.algos.population import Population, population_outs
 from bmil.algos.presets import list_presets, make_config, override
 from bmil.algos.trainer import Trainer
 from bmil.experiments.plots import plot_run
+from bmil.experiments.sweep import parse_seeds
 
 
 def _flag_fields(args, cfg) -> dict[str, object]:
@@ -39,6 +41,17 @@ def cmd_train(args) -> None:
         if key in flags and get_field(cfg, key) != get_field(given, key):
             raise ValueError(f"--set {a} and the command's flag for {key} ({flags[key]!r}) disagree; give one of them")
     cfg = validate(given)
+    if args.seeds is not None:  # a population: one process, the seeds' learning steps batched
+        seeds = parse_seeds(args.seeds)
+        base = args.out or f"runs/{cfg.algo}/{cfg.task}"
+        outs = population_outs(base, seeds)
+        summaries = Population(cfg, seeds, outs).train(resume=args.resume, redo_final=args.redo_final)
+        for out, summary in zip(outs, summaries):
+            if summary:
+                print(f"seed {summary['seed']}: {out}/summary.json, plot: {plot_run(out)}")
+        if not all(summaries):
+            raise SystemExit(3 if any(summaries) else 0)
+        return
     out = args.out or f"runs/{cfg.algo}/{cfg.task}/seed{cfg.seed}"
     summary = Trainer(cfg, out).train(resume=args.resume, redo_final=args.redo_final)
     if summary:
@@ -73,6 +86,9 @@ def add_commands(sub) -> None:
     s.add_argument("--algo", default="bmil", help="preset name (see `bmil algos`)")
     s.add_argument("--task", default="Hopper-P")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seeds", default=None,
+                   help="train these seeds (e.g. 0-4 or 0,2) as one population in this process; each writes "
+                        "OUT/seed<k> (OUT: --out, default runs/ALGO/TASK)")
     s.add_argument("--timesteps", type=int, default=None, help="agent environment steps")
     s.add_argument("--paper-timesteps", type=int, default=None,
                    help="the paper's timesteps, which counted expert streams too (10M = 7.5M agent steps)")

@@ -32,7 +32,7 @@ def a2c_loss(log_prob, values, advantages, returns, value_coef: float, entropy=N
     value = (returns.detach() - values).pow(2).mean()
     ent = entropy.mean() if entropy is not None else torch.zeros(())
     total = policy + value_coef * value - entropy_coef * ent
-    return total, {"policy_loss": policy.item(), "value_loss": value.item(), "entropy": ent.item()}
+    return total, {"policy_loss": policy.detach(), "value_loss": value.detach(), "entropy": ent.detach()}
 
 
 # ------------------------------------------------------------------ GAIL
@@ -52,7 +52,8 @@ def disc_bce(logits_agent, logits_expert, labels_agent, labels_expert):
 
 
 def disc_accuracy(logits_agent, logits_expert):
-    return float((logits_agent < 0).float().mean()), float((logits_expert > 0).float().mean())
+    """The share of agent samples D calls agent, and of expert samples it calls expert (tensors)."""
+    return (logits_agent < 0).float().mean(), (logits_expert > 0).float().mean()
 
 
 def belief_imitation_loss(logits_agent, logits_expert, labels_agent, labels_expert):

@@ -91,6 +91,7 @@ class Trainer:
         self.evals: list = []
         self.elapsed = 0.0
         self.lr = cfg.optim.lr
+        self.before_checkpoint: list = []
         self.collector.reset(seed=cfg.seed * 1000)
 
     def _load_demos(self) -> None:
@@ -129,12 +130,9 @@ class Trainer:
 
     def update(self) -> dict:
         """One iteration of Algorithm 1; returns its losses and diagnostics."""
-        r = self.cfg.rollout
         self.lr = self.updater.set_lr(1.0 - self.updates / self.total_updates)
         t0 = time.time()
-        if r.tbptt == "sawtooth" and self.updates % r.tbptt_updates == 0:
-            for carry in self.carries:
-                carry.cut()
+        self.cut_if_due()
         try:
             stats = self._bc_update() if self.bc else self._gail_update()
         except NonFiniteError as e:
@@ -144,13 +142,23 @@ class Trainer:
         self.elapsed += time.time() - t0
         return stats
 
-    def _gail_update(self) -> dict:
+    def batches(self) -> tuple[dict, dict]:
+        """This iteration's agent rollout and expert batch, as (c, B, ...) tensors."""
         roll = self.collector.collect()
         # raw next/prev obs are normalized with the current statistics for the regularizers
         roll["next_obs"] = self.normalizer(roll["next_obs"])
         roll["prev_obs"] = self.normalizer(roll["prev_obs"]) * (1 - roll["first"][..., None])
-        ag = to_torch(roll, self.device)
-        ex = self.expert.next_batch()
+        return to_torch(roll, self.device), self.expert.next_batch()
+
+    def cut_if_due(self) -> None:
+        """rollout.tbptt="sawtooth": every carry starts a new history when the update count is a multiple of K."""
+        r = self.cfg.rollout
+        if r.tbptt == "sawtooth" and self.updates % r.tbptt_updates == 0:
+            for carry in self.carries:
+                carry.cut()
+
+    def _gail_update(self) -> dict:
+        ag, ex = self.batches()
         stats = self.updater.onpolicy_step(ag, ex, (self.collector.carry, self.collector.disc_carry),
                                            (self.expert.carry, self.expert.disc_carry))
         if self.replay is not None and self.replay.ready():
@@ -199,6 +207,8 @@ class Trainer:
         }
 
     def save_checkpoint(self) -> None:
+        for sync in self.before_checkpoint:  # e.g. a population writes its batched optimizer state back
+            sync()
         checkpoint.save(self.out / CKPT, self.state_dict())
 
     def load_checkpoint(self, path: Path) -> None:
@@ -232,32 +242,49 @@ class Trainer:
             return self._train(resume, redo_final)
 
     def _train(self, resume: bool, redo_final: bool) -> dict:
-        run = self.cfg.run
-        resumed = self._start(resume, redo_final)
-        log = RunLogger(self.out, run.timesteps, self.progress(), self.agent_steps, run.progress, resumed, self.updates)
-        t_start, steps_start, last_ckpt = time.time(), self.progress(), time.time()
-        next_eval = (self.progress() // run.eval_every + 1) * run.eval_every if run.eval_every else None
+        self.begin(resume, redo_final)
         with _StopOnSignal() as stop:
             try:
-                while self.progress() < run.timesteps and not stop.requested:
-                    stats = self.update()
-                    log.advance(self.steps_per_update)
-                    if self.updates % run.log_every == 0:
-                        sps = (self.progress() - steps_start) / max(time.time() - t_start, 1e-9)
-                        if next_eval is not None and self.progress() >= next_eval:
-                            ev = self._eval_and_record()
-                            stats["eval_return_stochastic"] = ev["stochastic"]["return_mean"]
-                            stats["eval_return_deterministic"] = ev["deterministic"]["return_mean"]
-                            next_eval += run.eval_every
-                        self._log(log, stats, sps)
-                        self._check_params()
-                    if time.time() - last_ckpt > run.checkpoint_minutes * 60:
-                        self.save_checkpoint()
-                        last_ckpt = time.time()
+                while not self.done() and not stop.requested:
+                    self.after_update(self.update())
             finally:
-                log.close()
+                self.log.close()
+        return self.end(stopped=stop.requested)
+
+    def done(self) -> bool:
+        return self.progress() >= self.cfg.run.timesteps
+
+    def begin(self, resume: bool, redo_final: bool = False) -> None:
+        """Start (or resume) the run in ``out``: checks, checkpoint, config.json, the logger."""
+        run = self.cfg.run
+        resumed = self._start(resume, redo_final)
+        self.log = RunLogger(self.out, run.timesteps, self.progress(), self.agent_steps, run.progress, resumed,
+                             self.updates)
+        self._t_start, self._steps_start, self._last_ckpt = time.time(), self.progress(), time.time()
+        self._next_eval = (self.progress() // run.eval_every + 1) * run.eval_every if run.eval_every else None
+
+    def after_update(self, stats: dict, checkpoint: bool = True) -> None:
+        """Progress, the periodic log row and evaluation, the parameter check and (with ``checkpoint``)
+        the timed checkpoint, after each update."""
+        run = self.cfg.run
+        self.log.advance(self.steps_per_update)
+        if self.updates % run.log_every == 0:
+            sps = (self.progress() - self._steps_start) / max(time.time() - self._t_start, 1e-9)
+            if self._next_eval is not None and self.progress() >= self._next_eval:
+                ev = self._eval_and_record()
+                stats["eval_return_stochastic"] = ev["stochastic"]["return_mean"]
+                stats["eval_return_deterministic"] = ev["deterministic"]["return_mean"]
+                self._next_eval += run.eval_every
+            self._log(self.log, stats, sps)
+            self._check_params()
+        if checkpoint and time.time() - self._last_ckpt > run.checkpoint_minutes * 60:
+            self.save_checkpoint()
+            self._last_ckpt = time.time()
+
+    def end(self, stopped: bool) -> dict:
+        """The last checkpoint; then the summary, or {} when stopped early."""
         self.save_checkpoint()
-        if stop.requested:
+        if stopped:
             print(f"stopped at agent step {self.agent_steps}; checkpoint written to {self.out / CKPT}; "
                   f"continue with the same command and --resume")
             return {}

@@ -4,6 +4,7 @@ regularizers) and the off-policy regularizer step, each returning its statistics
 from __future__ import annotations
 
 import torch
+from torch import nn
 from torch.func import functional_call
 
 from bmil.algos import losses as L
@@ -15,8 +16,156 @@ class NonFiniteError(RuntimeError):
     pass
 
 
+class Losses(nn.Module):
+    """The losses of one iteration as functions of the model's parameters and a batch of tensors.
+
+    The :class:`Updater` differentiates them for one run; a population evaluates the same
+    functions for N seeds at once (``torch.func.functional_call`` + ``vmap`` over stacked
+    parameters). Statistics are returned as tensors."""
+
+    def __init__(self, cfg, model: BMILModel):
+        super().__init__()
+        self.cfg, self.model = cfg, model
+        self.horizons = cfg.model.horizons() if model.reg is not None else []
+        self.count_masked = cfg.loss.reg_mask_mean == "all"
+
+    def forward(self, inp: dict, kind: str = "onpolicy"):
+        """For a population's vmap: ``kind="onpolicy"``, everything of :meth:`beliefs`,
+        :meth:`discriminator` and :meth:`policy` in one call (loss.imitation_disc="pre_update");
+        ``kind="replay"``, :meth:`replay`."""
+        if kind == "replay":
+            return self.replay(inp)
+        b, db, s_end, ds_end = self.beliefs(inp)
+        d_loss, reward, d_stats = self.discriminator(b, db, inp)
+        total, p_stats = self.policy(b, db, inp, reward)
+        out = {"disc_loss": d_loss, "model_loss": total, "stats": {**d_stats, **p_stats}}
+        for key, state in (("state", s_end), ("disc_state", ds_end)):
+            if state is not None:
+                out[key] = state
+        return out
+
+    @staticmethod
+    def inputs(ag: dict, ex: dict) -> dict:
+        """Agent (first B columns) and expert streams go through every network as one batch; the
+        losses take their own parts, so this is the same computation with half the calls."""
+        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs_in", "prev_act", "first", "next_obs", "prev_obs", "obs")}
+        both["act"] = torch.cat([ag["act_model"], ex["act"]], 1)  # the networks read executed actions
+        return {"ag": ag, "ex": ex, "both": both}
+
+    def beliefs(self, inp: dict):
+        """The beliefs over the window from staged unroll inputs (``inp["unroll"]``, ``inp["disc_unroll"]``:
+        :meth:`BeliefCarry.stage_many`), with the states they end in."""
+        model, c = self.model, self.cfg.rollout.rollout_len
+        b = s_end = db = ds_end = None
+        if model.belief is not None:
+            b, s_end = model.belief.unroll(*inp["unroll"])
+            b = b[-c:]
+        else:
+            b = inp["both"]["obs"][..., :0]
+        if model.disc_belief is not None:
+            db, ds_end = model.disc_belief.unroll(*inp["disc_unroll"])
+            db = db[-c:]
+        return b, db, s_end, ds_end
+
+    def discriminator(self, b, db, inp: dict):
+        """D's loss on detached beliefs (Algorithm 1, line 13) and the reward from D before its update (line 6)."""
+        model, lc = self.model, self.cfg.loss
+        both, (lab_ag, lab_ex) = inp["both"], inp["labels"]
+        B = self.cfg.rollout.num_envs
+        logit = model.disc(model.disc_features(b, db, both["obs_in"], detach_belief=True), both["act"])
+        logit_ag, logit_ex = logit[:, :B], logit[:, B:]
+        reward = L.gail_reward(logit_ag.detach(), lc.reward_eps)
+        d_bce = L.disc_bce(logit_ag, logit_ex, lab_ag, lab_ex)
+        acc_ag, acc_ex = L.disc_accuracy(logit_ag.detach(), logit_ex.detach())
+        return d_bce, reward, {"disc_loss": d_bce.detach(), "disc_acc_agent": acc_ag, "disc_acc_expert": acc_ex,
+                               "gail_reward": reward.mean()}
+
+    def policy(self, b, db, inp: dict, reward):
+        """A2C on the GAIL reward (line 10), L^IM (line 14) and the 1-step regularizers on the
+        on-policy and expert streams (the model's loss)."""
+        model, lc, r = self.model, self.cfg.loss, self.cfg.rollout
+        c, B = r.rollout_len, r.num_envs
+        ag, ex, both, (lab_ag, lab_ex) = inp["ag"], inp["ex"], inp["both"], inp["labels"]
+        agnostic = lc.belief_training == "agnostic"
+        # ---- A2C on the belief (task-aware: gradients reach the belief)
+        feats = model.features(b[:, :B], ag["obs_in"], detach_belief=agnostic)
+        values = model.critic(feats).squeeze(-1)
+        logp = model.actor.log_prob(feats, ag["act"])
+        rew = reward + lc.gamma * ag["trunc_boot"]
+        adv, ret = L.gae(rew, values.detach(), ag["last_v"], ag["nonterminal"], lc.gamma, lc.gae_lambda)
+        entropy = model.actor.entropy(feats) if lc.entropy_coef else None
+        total, stats = L.a2c_loss(logp, values, adv, ret, lc.value_coef, entropy, lc.entropy_coef)
+        stats["policy_std"] = model.actor.log_std.exp().mean().detach()
+        # ---- L^IM: D's loss with the belief attached and D's weights detached (D itself frozen here)
+        if model.belief is not None and not agnostic and model.cfg.disc_reads_belief and lc.imitation_coef:
+            frozen = {k: v.detach() for k, v in model.disc.named_parameters()}
+            lim = functional_call(model.disc, frozen, (model.disc_features(b, db, both["obs_in"], False), both["act"]),
+                                  {"detach_action_encoding": True})
+            im = L.belief_imitation_loss(lim[:, :B], lim[:, B:], lab_ag, lab_ex)
+            total = total + lc.imitation_coef * im
+            stats["imitation_loss"] = im.detach()
+        # ---- 1-step regularizers on on-policy and expert streams
+        if model.reg is not None and lc.onpolicy_reg and 1 in self.horizons:
+            flat_b, w = b.reshape(-1, b.shape[-1]), self.onestep_windows(both)
+            if lc.onpolicy_reg_mean == "all_rows":
+                terms = {"onpolicy": L.regularizer_losses(model, flat_b, w, 1, self._reg_target(),
+                                                          count_masked=self.count_masked)}
+            else:
+                is_agent = (torch.arange(b.shape[1], device=b.device) < B).expand(c, -1).reshape(-1)
+                terms = L.regularizer_losses(model, flat_b, w, 1, self._reg_target(),
+                                             groups={"agent": is_agent, "expert": ~is_agent},
+                                             count_masked=self.count_masked)
+            for name, group in terms.items():
+                for k, v in group.items():
+                    total = total + lc.reg_coef * v
+                    stats[f"reg_{name}_{k}"] = v.detach()
+        return total, stats
+
+    def onestep_windows(self, b: dict) -> dict:
+        """Horizon-1 regularizer inputs for a (c, B) batch of stream steps, flattened."""
+        f = lambda x: x.reshape(-1, *x.shape[2:])
+        first = f(b["first"])
+        w = {"fut_acts": f(b["act"])[:, None], "past_acts": f(b["prev_act"])[:, None],
+             "fwd_obs": f(b["next_obs"]), "inv_obs": f(b["prev_obs"]),
+             "fwd_mask": torch.ones(first.shape[0], dtype=torch.bool, device=first.device),
+             "inv_mask": first < 0.5}
+        if self.cfg.loss.inverse_first == "first_obs":
+            # at an episode start the inverse term predicts o_0 from (b_0, enc(a_{-1} = 0))
+            start = (first > 0.5)[:, None]
+            w["inv_obs"] = torch.where(start, f(b["obs"]), w["inv_obs"])
+            w["past_acts"] = w["past_acts"] * (~start)[:, None]
+            w["inv_mask"] = torch.ones_like(w["inv_mask"])
+        return w
+
+    def replay(self, inp: dict):
+        """The 1- and k-step regularizers on replayed agent episodes (Algorithm 1, lines 15-17), from
+        staged unroll inputs (``inp["unroll"]``) and the batch's windows (``inp["batch"]``)."""
+        model, lc = self.model, self.cfg.loss
+        bt, c = inp["batch"], self.cfg.rollout.rollout_len
+        b, s_end = model.belief.unroll(*inp["unroll"])
+        b = b[-c:].reshape(-1, model.cfg.belief_dim)
+        tf, total, stats = self._reg_target(), 0.0, {}
+        for n in self.horizons:
+            w = {k: v.reshape(-1, *v.shape[2:]) for k, v in bt[f"win{n}"].items()}
+            w["fwd_mask"], w["inv_mask"] = w["fwd_mask"] > 0.5, w["inv_mask"] > 0.5
+            for k, v in L.regularizer_losses(model, b, w, n, tf, count_masked=self.count_masked).items():
+                total = total + lc.reg_coef * v
+                stats[f"reg_replay_{k}"] = v.detach()
+        return total, stats, s_end
+
+    def _reg_target(self):
+        if self.cfg.model.reg_space == "encoding":
+            enc = self.model.encoder.obs
+            return lambda o: enc(o).detach()
+        return lambda o: o
+
+
+def as_floats(stats: dict) -> dict:
+    return {k: float(v) for k, v in stats.items()}
+
+
 class Updater:
-    """Optimizers and losses (Algorithm 1, lines 10, 13-17).
+    """Optimizers and losses (Algorithm 1, lines 10, 13-17) of one run.
 
     Order within :meth:`onpolicy_step` (loss.imitation_disc="pre_update", the 2018 code): the
     reward and D's loss read D before its update; L^IM reads the same D; both backward passes
@@ -26,13 +175,13 @@ class Updater:
     def __init__(self, cfg, model: BMILModel, device, generator: torch.Generator):
         self.cfg, self.model, self.device, self.gen = cfg, model, device, generator
         o = cfg.optim
+        self.losses = Losses(cfg, model)
         self.model_params = model.model_parameters()
         self.disc_params = model.disc_parameters()
         # foreach: the same update as the per-tensor loop, in a few C++ calls instead of ~5 per tensor
         self.model_opt = torch.optim.RMSprop(self.model_params, lr=o.lr, alpha=o.alpha, eps=o.eps, foreach=True)
         self.disc_opt = torch.optim.RMSprop(self.disc_params, lr=o.disc_lr, alpha=o.alpha, eps=o.eps, foreach=True)
-        self.horizons = cfg.model.horizons() if model.reg is not None else []
-        self.count_masked = cfg.loss.reg_mask_mean == "all"
+        self.horizons = self.losses.horizons
 
     # ---------------------------------------------------------------- schedule and clipping
     def set_lr(self, frac: float) -> float:
@@ -56,137 +205,65 @@ class Updater:
         return float(torch.nn.utils.clip_grad_norm_([p for p in params if p.grad is not None],
                                                     self.cfg.loss.max_grad_norm, foreach=True))
 
-    def _check_finite(self, loss, stats, where: str) -> None:
+    @staticmethod
+    def _check_finite(loss, stats, where: str) -> None:
         if not torch.isfinite(loss):
             bad = [k for k, v in stats.items() if not (v == v and abs(v) != float("inf"))]
             raise NonFiniteError(f"{where}: {', '.join(bad) or 'total'}")
 
-    def _reg_target(self):
-        if self.cfg.model.reg_space == "encoding":
-            enc = self.model.encoder.obs
-            return lambda o: enc(o).detach()
-        return lambda o: o
+    def labels(self, B: int, E: int) -> tuple:
+        """The soft labels of this iteration, redrawn every time: agent (c, B), expert (c, E)."""
+        lc, c = self.cfg.loss, self.cfg.rollout.rollout_len
+        lab_ag = L.soft_labels(c * B, *lc.agent_label, generator=self.gen).to(self.device).view(c, B)
+        lab_ex = L.soft_labels(c * E, *lc.expert_label, generator=self.gen).to(self.device).view(c, E)
+        return lab_ag, lab_ex
 
     # ---------------------------------------------------------------- on-policy
     def onpolicy_step(self, ag: dict, ex: dict, agent_carries, expert_carries) -> dict:
         """One update from the agent's rollout ``ag`` and the expert batch ``ex`` ((c, B, ...) tensors).
         ``*_carries`` are (policy belief carry, D's own belief carry) of each side."""
         model, r = self.model, self.cfg.rollout
-        c, B = r.rollout_len, r.num_envs
-        # Agent (first B columns) and expert streams go through every network as one batch; the
-        # losses take their own parts, so this is the same computation with half the calls.
-        both = {k: torch.cat([ag[k], ex[k]], 1) for k in ("obs_in", "prev_act", "first")}
-        both["act"] = torch.cat([ag["act_model"], ex["act"]], 1)  # the networks read executed actions
+        inp = self.losses.inputs(ag, ex)
         seqs = [[ag[k], ex[k]] for k in ("obs", "prev_act", "first")]
         # beliefs with gradient over the stored windows
-        if model.belief is not None:
-            b = BeliefCarry.unroll_many([agent_carries[0], expert_carries[0]], *seqs)
-        else:
-            b = torch.zeros(c, B + r.num_expert_streams, 0, device=self.device)
-        db = None
-        if model.disc_belief is not None:
-            db = BeliefCarry.unroll_many([agent_carries[1], expert_carries[1]], *seqs)
-        stats, fwd = self.discriminator_step(b, db, both, B)
-        stats.update(self.policy_step(b, db, both, ag, ex, fwd))
+        b = BeliefCarry.unroll_many([agent_carries[0], expert_carries[0]], *seqs) if model.belief is not None \
+            else inp["both"]["obs"][..., :0]
+        db = BeliefCarry.unroll_many([agent_carries[1], expert_carries[1]], *seqs) \
+            if model.disc_belief is not None else None
+        inp["labels"] = self.labels(r.num_envs, r.num_expert_streams)
+        stats, reward = self.discriminator_step(b, db, inp)
+        stats.update(self.policy_step(b, db, inp, reward))
         return stats
 
-    def discriminator_step(self, b, db, both: dict, B: int) -> tuple[dict, dict]:
-        """D's loss on detached beliefs (Algorithm 1, line 13) and the reward before its update (line 6)."""
-        model, lc = self.model, self.cfg.loss
-        logit = model.disc(model.disc_features(b, db, both["obs_in"], detach_belief=True), both["act"])
-        logit_ag, logit_ex = logit[:, :B], logit[:, B:]
-        with torch.no_grad():
-            reward = L.gail_reward(logit_ag, lc.reward_eps)
-        lab_ag = L.soft_labels(logit_ag.numel(), *lc.agent_label, generator=self.gen).to(self.device).view_as(logit_ag)
-        lab_ex = L.soft_labels(logit_ex.numel(), *lc.expert_label, generator=self.gen).to(self.device).view_as(logit_ex)
-        d_bce = L.disc_bce(logit_ag, logit_ex, lab_ag, lab_ex)
-        acc_ag, acc_ex = L.disc_accuracy(logit_ag.detach(), logit_ex.detach())
+    def discriminator_step(self, b, db, inp: dict) -> tuple[dict, torch.Tensor]:
+        """D's loss and backward pass (its optimizer steps here only with loss.imitation_disc="post_update")."""
+        d_bce, reward, stats = self.losses.discriminator(b, db, inp)
         self.disc_opt.zero_grad(set_to_none=True)
-        (lc.disc_coef * d_bce).backward()
-        if lc.imitation_disc == "post_update":  # D steps before L^IM reads it (unclipped)
+        (self.cfg.loss.disc_coef * d_bce).backward()
+        if self.cfg.loss.imitation_disc == "post_update":  # D steps before L^IM reads it (unclipped)
             self.disc_opt.step()
-        stats = {"disc_loss": d_bce.item(), "disc_acc_agent": acc_ag, "disc_acc_expert": acc_ex,
-                 "gail_reward": reward.mean().item()}
-        return stats, {"reward": reward, "labels": (lab_ag, lab_ex)}
+        return as_floats(stats), reward
 
-    def policy_step(self, b, db, both: dict, ag: dict, ex: dict, fwd: dict) -> dict:
-        """A2C on the GAIL reward (line 10), L^IM (line 14) and the 1-step regularizers on the
-        on-policy and expert streams; one step of the model's optimizer (and D's, pre-update)."""
-        model, lc, r = self.model, self.cfg.loss, self.cfg.rollout
-        c, B = r.rollout_len, r.num_envs
-        agnostic = lc.belief_training == "agnostic"
-        reward, (lab_ag, lab_ex) = fwd["reward"], fwd["labels"]
-        # ---- A2C on the belief (task-aware: gradients reach the belief)
-        feats = model.features(b[:, :B], ag["obs_in"], detach_belief=agnostic)
-        values = model.critic(feats).squeeze(-1)
-        logp = model.actor.log_prob(feats, ag["act"])
-        rew = reward + lc.gamma * ag["trunc_boot"]
-        adv, ret = L.gae(rew, values.detach(), ag["last_v"], ag["nonterminal"], lc.gamma, lc.gae_lambda)
-        entropy = model.actor.entropy(feats) if lc.entropy_coef else None
-        total, stats = L.a2c_loss(logp, values, adv, ret, lc.value_coef, entropy, lc.entropy_coef)
-        stats["policy_std"] = model.actor.log_std.exp().mean().item()
-        # ---- L^IM: D's loss with the belief attached and D's weights detached (D itself frozen here)
-        if model.belief is not None and not agnostic and model.cfg.disc_reads_belief and lc.imitation_coef:
-            frozen = {k: v.detach() for k, v in model.disc.named_parameters()}
-            lim = functional_call(model.disc, frozen, (model.disc_features(b, db, both["obs_in"], False), both["act"]),
-                                  {"detach_action_encoding": True})
-            im = L.belief_imitation_loss(lim[:, :B], lim[:, B:], lab_ag, lab_ex)
-            total = total + lc.imitation_coef * im
-            stats["imitation_loss"] = im.item()
-        # ---- 1-step regularizers on on-policy and expert streams
-        if model.reg is not None and lc.onpolicy_reg and 1 in self.horizons:
-            for k in ("next_obs", "prev_obs", "obs"):
-                both[k] = torch.cat([ag[k], ex[k]], 1)
-            flat_b, w = b.reshape(-1, b.shape[-1]), self._onestep_windows(both)
-            if lc.onpolicy_reg_mean == "all_rows":
-                terms = {"onpolicy": L.regularizer_losses(model, flat_b, w, 1, self._reg_target(),
-                                                          count_masked=self.count_masked)}
-            else:
-                is_agent = (torch.arange(b.shape[1], device=self.device) < B).expand(c, -1).reshape(-1)
-                terms = L.regularizer_losses(model, flat_b, w, 1, self._reg_target(),
-                                             groups={"agent": is_agent, "expert": ~is_agent},
-                                             count_masked=self.count_masked)
-            for name, group in terms.items():
-                for k, v in group.items():
-                    total = total + lc.reg_coef * v
-                    stats[f"reg_{name}_{k}"] = v.item()
+    def policy_step(self, b, db, inp: dict, reward) -> dict:
+        """The model's loss, backward pass, clip, and its optimizer step (and D's, pre-update)."""
+        total, stats = self.losses.policy(b, db, inp, reward)
+        stats = as_floats(stats)
         self._check_finite(total, stats, "in the on-policy update")
         self.model_opt.zero_grad(set_to_none=True)
         total.backward()
         stats["grad_norm"] = self._clip(self._clipped_params())
         self.model_opt.step()
-        if lc.imitation_disc == "pre_update":
+        if self.cfg.loss.imitation_disc == "pre_update":
             self.disc_opt.step()
         return stats
-
-    def _onestep_windows(self, b: dict) -> dict:
-        """Horizon-1 regularizer inputs for a (c, B) batch of stream steps, flattened."""
-        f = lambda x: x.reshape(-1, *x.shape[2:])
-        first = f(b["first"])
-        w = {"fut_acts": f(b["act"])[:, None], "past_acts": f(b["prev_act"])[:, None],
-             "fwd_obs": f(b["next_obs"]), "inv_obs": f(b["prev_obs"]),
-             "fwd_mask": torch.ones(first.shape[0], dtype=torch.bool, device=self.device),
-             "inv_mask": first < 0.5}
-        if self.cfg.loss.inverse_first == "first_obs":
-            # at an episode start the inverse term predicts o_0 from (b_0, enc(a_{-1} = 0))
-            start = (first > 0.5)[:, None]
-            w["inv_obs"] = torch.where(start, f(b["obs"]), w["inv_obs"])
-            w["past_acts"] = w["past_acts"] * (~start)[:, None]
-            w["inv_mask"] = torch.ones_like(w["inv_mask"])
-        return w
 
     # ---------------------------------------------------------------- off-policy
     def replay_step(self, bt: dict, carry: BeliefCarry) -> dict:
         """The 1- and k-step regularizers on 32 replayed agent episodes (Algorithm 1, lines 15-17)."""
-        model, lc = self.model, self.cfg.loss
-        b = carry.unroll(bt["obs"], bt["prev_act"], bt["first"]).reshape(-1, model.cfg.belief_dim)
-        tf, total, stats = self._reg_target(), 0.0, {}
-        for n in self.horizons:
-            w = {k: v.reshape(-1, *v.shape[2:]) for k, v in bt[f"win{n}"].items()}
-            w["fwd_mask"], w["inv_mask"] = w["fwd_mask"] > 0.5, w["inv_mask"] > 0.5
-            for k, v in L.regularizer_losses(model, b, w, n, tf, count_masked=self.count_masked).items():
-                total = total + lc.reg_coef * v
-                stats[f"reg_replay_{k}"] = v.item()
+        staged = BeliefCarry.stage_many([carry], [bt["obs"]], [bt["prev_act"]], [bt["first"]])
+        total, stats, s_end = self.losses.replay({"unroll": staged, "batch": bt})
+        BeliefCarry.finish_many([carry], s_end)
+        stats = as_floats(stats)
         self._check_finite(total, stats, "in the off-policy update")
         self.model_opt.zero_grad(set_to_none=True)
         total.backward()

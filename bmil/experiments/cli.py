@@ -9,7 +9,7 @@ def cmd_sweep(args) -> None:
     from bmil.experiments.sweep import parse_seeds, plan, sweep
 
     specs = plan(args.algos.split(","), args.tasks.split(","), parse_seeds(args.seeds), args.timesteps, args.out,
-                 args.set, args.eval_episodes, args.demos)
+                 args.set, args.eval_episodes, args.demos, population=args.population)
     results = sweep(specs, args.out, backend=args.backend, workers=args.workers, address=args.address,
                     cpus_per_run=args.cpus_per_run)
     if any(r["status"] == "failed" for r in results):
@@ -85,6 +85,8 @@ def add_commands(sub) -> None:
     s.add_argument("--eval-episodes", type=int, default=None)
     s.add_argument("--demos", default=None, help="dataset file for every run (default: each task's own)")
     s.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    s.add_argument("--population", action="store_true",
+                   help="train each (algo, task)'s seeds as one population (one process; `bmil train --seeds`)")
     s.set_defaults(func=cmd_sweep)
     s = sub.add_parser("report", help="Markdown report with tables, learning curves and aggregates")
     s.add_argument("runs", nargs="+", help="run or sweep folders")

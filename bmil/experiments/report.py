@@ -84,8 +84,11 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
         for man in manifests:
             m = _read_or_skip(man, "sweep manifest", ("runs",))
             for spec in (m or {}).get("runs", []):
-                if not (Path(spec["out"]) / "summary.json").exists():
-                    missing.append(f"{spec['algo']} / {spec['task']} / seed {spec['seed']} ({spec['out']})")
+                members = [(k, Path(spec["out"]) / f"seed{k}") for k in spec["seeds"]] if spec.get("seeds") \
+                    else [(spec["seed"], Path(spec["out"]))]
+                for seed, d in members:
+                    if not (d / "summary.json").exists():
+                        missing.append(f"{spec['algo']} / {spec['task']} / seed {seed} ({d})")
     where = ", ".join(map(str, roots))
     if not runs and not missing:
         raise ValueError(f"no runs under {where} (no config.json found)")

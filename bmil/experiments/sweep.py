@@ -33,10 +33,12 @@ class RunSpec:
     sets: list = field(default_factory=list)
     eval_episodes: int | None = None
     demos: str | None = None  # dataset file; None = the task's shipped or cached one
+    seeds: list | None = None  # a population: these seeds in one process, writing out/seed<k>
 
     def command(self) -> list[str]:
-        cmd = [sys.executable, "-m", "bmil.cli", "train", "--algo", self.algo, "--task", self.task, "--seed",
-               str(self.seed), "--timesteps", str(self.timesteps), "--out", self.out, "--resume", "--no-progress"]
+        seed = ["--seeds", ",".join(map(str, self.seeds))] if self.seeds else ["--seed", str(self.seed)]
+        cmd = [sys.executable, "-m", "bmil.cli", "train", "--algo", self.algo, "--task", self.task, *seed,
+               "--timesteps", str(self.timesteps), "--out", self.out, "--resume", "--no-progress"]
         if self.eval_episodes is not None:
             cmd += ["--eval-episodes", str(self.eval_episodes)]
         if self.demos is not None:
@@ -45,11 +47,14 @@ class RunSpec:
             cmd += ["--set", s]
         return cmd
 
+    def run_dirs(self) -> list[Path]:
+        return [Path(self.out) / f"seed{k}" for k in self.seeds] if self.seeds else [Path(self.out)]
+
     def status(self) -> str:
-        d = Path(self.out)
-        if (d / "summary.json").exists():
+        dirs = self.run_dirs()
+        if all((d / "summary.json").exists() for d in dirs):
             return "done"
-        return "partial" if (d / "checkpoint.pt").exists() else "new"
+        return "partial" if any((d / "checkpoint.pt").exists() for d in dirs) else "new"
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -69,13 +74,18 @@ def parse_seeds(text: str) -> list[int]:
 
 def plan(algos: list[str], tasks: list[str], seeds: list[int], timesteps: int, out: str | Path,
          sets: list[str] | None = None, eval_episodes: int | None = None,
-         demos: str | None = None) -> list[RunSpec]:
+         demos: str | None = None, population: bool = False) -> list[RunSpec]:
+    """One run per (task, algo, seed) in out/ALGO/TASK/seed<k>; with ``population``, one process per
+    (task, algo) training its seeds together (the same folders)."""
     for a in algos:
         if a not in PRESETS:
             raise ValueError(f"unknown algorithm {a!r}; known: {', '.join(PRESETS)}")
     for t in tasks:
         parse_task(t)
     out = Path(out)
+    if population:
+        return [RunSpec(a, t, seeds[0], timesteps, str(out / a / t), list(sets or []), eval_episodes, demos,
+                        seeds=list(seeds)) for t in tasks for a in algos]
     return [RunSpec(a, t, s, timesteps, str(out / a / t / f"seed{s}"), list(sets or []), eval_episodes,
                     demos) for t in tasks for a in algos for s in seeds]
 
@@ -98,8 +108,8 @@ def run_one(spec_dict: dict) -> dict:
         lines = (Path(spec.out) / "train.log").read_text().splitlines()
         res["log_tail"] = "\n".join(lines[-15:])
     else:
-        s = read_json(Path(spec.out) / "summary.json")
-        res["final_return_mean"] = s["final_return_mean"]
+        finals = [read_json(d / "summary.json")["final_return_mean"] for d in spec.run_dirs()]
+        res["final_return_mean"] = sum(finals) / len(finals)
     return res
 
 

@@ -100,6 +100,27 @@ class InputEncoder(nn.Module):
 
 
 # ---------------------------------------------------------------- recurrent beliefs
+def gru_cell(cell: nn.GRUCell, x, h):
+    """nn.GRUCell's function written out in matrix products (torch.func.vmap has no batching rule
+    for the fused cell); the same numbers up to rounding."""
+    gi = nn.functional.linear(x, cell.weight_ih, cell.bias_ih)
+    gh = nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
+    ir, iz, i_n = gi.chunk(3, -1)
+    hr, hz, h_n = gh.chunk(3, -1)
+    r, z = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
+    n = torch.tanh(i_n + r * h_n)
+    return n + z * (h - n)
+
+
+def lstm_cell(cell: nn.LSTMCell, x, hc):
+    """nn.LSTMCell's function in matrix products (for vmap, as :func:`gru_cell`)."""
+    h, c = hc
+    g = nn.functional.linear(x, cell.weight_ih, cell.bias_ih) + nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
+    i, f, gg, o = g.chunk(4, -1)
+    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
+    return torch.sigmoid(o) * torch.tanh(c), c
+
+
 class GRUBelief(nn.Module):
     """b_t = GRU([enc(o_t), enc(a_{t-1})], b_{t-1}), one GRUCell of ``hidden`` units (the paper's)."""
 
@@ -108,13 +129,17 @@ class GRUBelief(nn.Module):
         self.encoder = encoder
         self.cell = nn.GRUCell(encoder.out_dim, hidden)
         self.hidden = hidden
+        self.fused = True  # False: the cell in matrix products, for torch.func.vmap (populations)
+
+    def _cell(self, x, h):
+        return self.cell(x, h) if self.fused else gru_cell(self.cell, x, h)
 
     def initial_state(self, B: int, device=None):
         return torch.zeros(B, self.hidden, device=device)
 
     def step(self, obs, prev_act, h, first):
         keep = (1.0 - first).unsqueeze(-1)
-        h = self.cell(self.encoder(obs, prev_act, keep), h * keep)
+        h = self._cell(self.encoder(obs, prev_act, keep), h * keep)
         return h, h
 
     def unroll(self, obs, prev_act, h0, first):
@@ -123,7 +148,7 @@ class GRUBelief(nn.Module):
         x = self.encoder(obs, prev_act, keep)
         out, h = [], h0
         for t in range(obs.shape[0]):
-            h = self.cell(x[t], h * keep[t])
+            h = self._cell(x[t], h * keep[t])
             out.append(h)
         return torch.stack(out), h
 
@@ -136,6 +161,7 @@ class LSTMBelief(nn.Module):
         self.encoder = encoder
         self.cell = nn.LSTMCell(encoder.out_dim, hidden)
         self.hidden = hidden
+        self.fused = True  # False: the cell in matrix products, for torch.func.vmap (populations)
 
     def initial_state(self, B: int, device=None):
         return (torch.zeros(B, self.hidden, device=device), torch.zeros(B, self.hidden, device=device))
@@ -149,7 +175,8 @@ class LSTMBelief(nn.Module):
         x = self.encoder(obs, prev_act, keep)
         (h, c), out = state0, []
         for t in range(obs.shape[0]):
-            h, c = self.cell(x[t], (h * keep[t], c * keep[t]))
+            hc = (h * keep[t], c * keep[t])
+            h, c = self.cell(x[t], hc) if self.fused else lstm_cell(self.cell, x[t], hc)
             out.append(h)
         return torch.stack(out), (h, c)
 

@@ -1,0 +1,279 @@
+"""N seeds of one configuration trained in one process, their learning steps batched.
+
+Each member is a full :class:`~bmil.algos.trainer.Trainer` of its own seed: its environments,
+random-number streams, normalisation, expert and replay streams, belief carries, learning-rate
+schedule, evaluations, logs and checkpoints are those of a single-seed run, and it writes the
+same run folder (``.../seed<k>/``). What the population shares is the learning step: the
+members' parameters are stacked along a leading seed axis (``torch.func.stack_module_state``),
+the losses of all seeds are one ``torch.func.vmap`` of :class:`~bmil.algos.update.Losses` over
+them, one backward pass gives every seed its own gradient, each seed's gradient norm is clipped
+on its own, and one RMSprop over the stacked tensors is N RMSprops (the update is elementwise).
+The members' models are views into the stacked parameters, so they act with the current weights.
+
+A seed whose loss turns non-finite stops (its last checkpoint is kept); the others go on.
+Checkpoints are the members' own: a population resumes when every member resumes, and a
+member's checkpoint also resumes as a single-seed run.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from contextlib import ExitStack
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+from torch.func import functional_call, stack_module_state, vmap
+
+from bmil.algos.carry import BeliefCarry
+from bmil.algos.config import ConfigError, TrainConfig
+from bmil.algos.trainer import Trainer, _StopOnSignal
+from bmil.algos.update import Losses, NonFiniteError
+from bmil.nets.beliefs import tree_map
+from bmil.utils.lock import FolderLock
+
+
+def _stack(trees: list):
+    """Stack the tensors of several dicts/tuples of the same structure along a new leading axis."""
+    first = trees[0]
+    if isinstance(first, torch.Tensor):
+        return torch.stack(trees)
+    if first is None:
+        return None
+    if isinstance(first, (tuple, list)):
+        return type(first)(_stack([t[i] for t in trees]) for i in range(len(first)))
+    if isinstance(first, dict):
+        return {k: _stack([t[k] for t in trees]) for k in first}
+    return first  # plain values (shared by every seed)
+
+
+def seed_clip_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """``clip_grad_norm_`` for each seed (the leading axis) of stacked gradients; returns the norms."""
+    sq = torch.stack([g.reshape(g.shape[0], -1).pow(2).sum(1) for g in grads]).sum(0)
+    norm = sq.sqrt()
+    coef = (max_norm / (norm + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.reshape(-1, *([1] * (g.dim() - 1))))
+    return norm
+
+
+class Population:
+    """Seeds ``seeds`` of ``cfg``, member k writing ``outs[k]``."""
+
+    def __init__(self, cfg: TrainConfig, seeds: list[int], outs: list[str | Path]):
+        if len(seeds) != len(outs) or len(set(seeds)) != len(seeds) or not seeds:
+            raise ConfigError(f"a population needs distinct seeds, one run folder each; got seeds {seeds}")
+        if cfg.loss.imitation_disc != "pre_update":
+            raise ConfigError("population training batches D's and the model's losses into one step: it needs "
+                              "loss.imitation_disc='pre_update' (the default)")
+        if cfg.loss.objective != "gail":
+            raise ConfigError("population training runs loss.objective='gail' (cloning needs no population)")
+        self.cfg = cfg
+        self.members = [Trainer(replace(cfg, seed=s), out) for s, out in zip(seeds, outs)]
+        for m in self.members:
+            m.before_checkpoint.append(self._write_back)
+        template = copy.deepcopy(self.members[0].model)
+        for belief in (template.belief, template.disc_belief):
+            if belief is not None and hasattr(belief, "fused"):
+                belief.fused = False
+        self.losses = Losses(cfg, template)
+        self.names = [n for n, _ in template.named_parameters()]
+        disc = {id(p) for p in template.disc_parameters()}
+        self.disc_names = [n for n, p in template.named_parameters() if id(p) in disc]
+        self.model_names = [n for n in self.names if n not in set(self.disc_names)]
+        self.stopped: list[tuple[Trainer, str]] = []
+
+    # ---------------------------------------------------------------- stacking
+    def _restack(self) -> None:
+        """Stack the active members' parameters and optimizer states; make their models views of them."""
+        ms, o = self.members, self.cfg.optim
+        per = [dict(m.model.named_parameters()) for m in ms]
+        self.params = {n: torch.stack([p[n].detach() for p in per]).requires_grad_(True) for n in self.names}
+        for k, m in enumerate(ms):
+            for n, p in m.model.named_parameters():
+                p.data = self.params[n][k]  # the member acts with the stacked weights
+        self.model_opt = torch.optim.RMSprop([self.params[n] for n in self.model_names], lr=o.lr, alpha=o.alpha,
+                                             eps=o.eps, foreach=True)
+        self.disc_opt = torch.optim.RMSprop([self.params[n] for n in self.disc_names], lr=o.disc_lr, alpha=o.alpha,
+                                            eps=o.eps, foreach=True)
+        for opt, own in ((self.model_opt, lambda m: m.updater.model_opt), (self.disc_opt, lambda m: m.updater.disc_opt)):
+            states = [own(m).state_dict()["state"] for m in ms]
+            if not states[0]:
+                continue
+            stacked = {}
+            for i in states[0]:
+                stacked[i] = {k: (torch.stack([s[i][k] for s in states]) if k == "square_avg" else states[0][i][k])
+                              for k in states[0][i]}
+            sd = opt.state_dict()
+            sd["state"] = stacked
+            opt.load_state_dict(sd)
+
+    def _write_back(self) -> None:
+        """Each member's optimizer state from the stacked one (before it writes its checkpoint)."""
+        for opt, own in ((self.model_opt, lambda m: m.updater.model_opt), (self.disc_opt, lambda m: m.updater.disc_opt)):
+            stacked = opt.state_dict()["state"]
+            if not stacked:
+                continue
+            for k, m in enumerate(self.members):
+                sd = own(m).state_dict()
+                sd["state"] = {i: {key: (v[k].clone() if key == "square_avg" else v.clone() if torch.is_tensor(v) else v)
+                                   for key, v in st.items()} for i, st in stacked.items()}
+                own(m).load_state_dict(sd)
+
+    def _vmapped(self, kind: str):
+        """``Losses`` of every seed at once: vmap over the stacked parameters and inputs."""
+        losses = self.losses
+
+        def one(params, inp):
+            return functional_call(losses, {f"model.{n}": v for n, v in params.items()}, (inp,), {"kind": kind})
+
+        return vmap(one, randomness="error")
+
+    # ---------------------------------------------------------------- one iteration of every seed
+    def update(self) -> list[dict]:
+        """One iteration for every active member; returns their statistics (in member order)."""
+        ms, lc, r = self.members, self.cfg.loss, self.cfg.rollout
+        frac = 1.0 - ms[0].updates / ms[0].total_updates
+        for opt, lr in ((self.model_opt, self.cfg.optim.lr), (self.disc_opt, self.cfg.optim.disc_lr)):
+            for g in opt.param_groups:
+                g["lr"] = lr * (frac if self.cfg.optim.linear_decay else 1.0)
+        t0 = time.time()
+        inputs = []
+        for m in ms:
+            m.lr = self.cfg.optim.lr * (frac if self.cfg.optim.linear_decay else 1.0)
+            m.cut_if_due()
+            ag, ex = m.batches()
+            inp = Losses.inputs(ag, ex)
+            seqs = [[ag[k], ex[k]] for k in ("obs", "prev_act", "first")]
+            if m.model.belief is not None:
+                inp["unroll"] = self._stage([m.collector.carry, m.expert.carry], seqs)
+            if m.model.disc_belief is not None:
+                inp["disc_unroll"] = self._stage([m.collector.disc_carry, m.expert.disc_carry], seqs)
+            inp["labels"] = m.updater.labels(r.num_envs, r.num_expert_streams)
+            inputs.append(inp)
+        out = self._vmapped("onpolicy")(self.params, _stack(inputs))
+        bad = self._nonfinite(out["disc_loss"] + out["model_loss"])
+        for opt in (self.model_opt, self.disc_opt):
+            opt.zero_grad(set_to_none=True)
+        (lc.disc_coef * out["disc_loss"].sum() + out["model_loss"].sum()).backward()
+        clipped = [self.params[n] for n in (self.names if lc.grad_clip == "joint" else self.model_names)]
+        norms = seed_clip_([p.grad for p in clipped if p.grad is not None], lc.max_grad_norm)
+        self._zero_rows(bad)
+        self.model_opt.step()
+        self.disc_opt.step()
+        stats = [{k: float(v[i]) for k, v in out["stats"].items()} for i in range(len(ms))]
+        for i, m in enumerate(ms):
+            stats[i]["grad_norm"] = float(norms[i])
+            if m.model.belief is not None:
+                BeliefCarry.finish_many([m.collector.carry, m.expert.carry], tree_map(lambda s: s[i], out["state"]))
+            if m.model.disc_belief is not None:
+                BeliefCarry.finish_many([m.collector.disc_carry, m.expert.disc_carry],
+                                        tree_map(lambda s: s[i], out["disc_state"]))
+        if all(m.replay is not None and m.replay.ready() for m in ms):
+            for _ in range(r.offpolicy_updates):
+                self._replay_step(stats, bad)
+        dt = time.time() - t0  # each member's wall time: its steps/s is its own, the population's is N times it
+        for m in ms:
+            m.updates += 1
+            m.elapsed += dt
+        self._stop(bad, stats)
+        return stats
+
+    def _replay_step(self, stats: list[dict], bad: set) -> None:
+        ms = self.members
+        inputs = []
+        for m in ms:
+            bt = m.replay.next_batch()
+            inputs.append({"unroll": self._stage([m.replay.carry], [[bt["obs"]], [bt["prev_act"]], [bt["first"]]]),
+                           "batch": bt})
+        total, st, s_end = self._vmapped("replay")(self.params, _stack(inputs))
+        bad |= self._nonfinite(total)
+        self.model_opt.zero_grad(set_to_none=True)
+        total.sum().backward()
+        lc = self.cfg.loss
+        # joint: D's gradients of this iteration are in the norm too, as in the single-seed step
+        clipped = [self.params[n] for n in (self.names if lc.grad_clip == "joint" else self.model_names)]
+        norms = seed_clip_([p.grad for p in clipped if p.grad is not None], lc.max_grad_norm)
+        self._zero_rows(bad)
+        self.model_opt.step()
+        for i, m in enumerate(ms):
+            stats[i].update({k: float(v[i]) for k, v in st.items()}, grad_norm_replay=float(norms[i]))
+            BeliefCarry.finish_many([m.replay.carry], tree_map(lambda s: s[i], s_end))
+
+    @staticmethod
+    def _stage(carries, seqs):
+        staged = BeliefCarry.stage_many(carries, *seqs)
+        # every member's histories start together (_catch_up cuts them all) and are cut together after
+        assert staged is not None, "population members' belief histories differ in length"
+        return staged
+
+    def _nonfinite(self, losses: torch.Tensor) -> set:
+        return {i for i in range(len(self.members)) if not torch.isfinite(losses[i])}
+
+    def _zero_rows(self, bad: set) -> None:
+        """A seed that went non-finite takes no step (its weights stay as they were)."""
+        if not bad:
+            return
+        rows = torch.tensor(sorted(bad))
+        for p in self.params.values():
+            if p.grad is not None:
+                p.grad[rows] = 0.0
+
+    def _stop(self, bad: set, stats: list[dict]) -> None:
+        if not bad:
+            return
+        for i in sorted(bad, reverse=True):
+            m = self.members.pop(i)
+            stats.pop(i)
+            msg = (f"seed {m.cfg.seed} stopped: non-finite loss at update {m.updates} (agent step {m.agent_steps}); "
+                   f"its last good checkpoint in {m.out} is kept, the other seeds go on")
+            print(msg)
+            m.log.close()
+            self.stopped.append((m, msg))
+        if self.members:
+            self._restack()
+
+    # ---------------------------------------------------------------- the loop
+    def train(self, resume: bool = False, redo_final: bool = False) -> list[dict]:
+        """Train every member to run.timesteps; returns their summaries ({} for a stopped one)."""
+        run = self.cfg.run
+        with ExitStack() as locks:
+            for m in self.members:
+                m.out.mkdir(parents=True, exist_ok=True)
+                locks.enter_context(FolderLock(m.out))
+            for m in self.members:
+                m.begin(resume, redo_final)
+            self._catch_up()
+            self._restack()
+            all_members = list(self.members)
+            last_ckpt = time.time()
+            with _StopOnSignal() as stop:
+                try:
+                    while self.members and not self.members[0].done() and not stop.requested:
+                        for m, st in zip(self.members, self.update()):
+                            m.after_update(st, checkpoint=False)
+                        if time.time() - last_ckpt > run.checkpoint_minutes * 60:
+                            for m in self.members:
+                                m.save_checkpoint()
+                            last_ckpt = time.time()
+                finally:
+                    for m in self.members:
+                        m.log.close()
+            stopped = {id(m) for m, _ in self.stopped}
+            return [{} if id(m) in stopped else m.end(stopped=stop.requested) for m in all_members]
+
+    def _catch_up(self) -> None:
+        """Members resumed from checkpoints of different updates (a kill between two members'
+        checkpoints) train alone until they reach the furthest, then the population steps together."""
+        target = max(m.updates for m in self.members)
+        for m in self.members:
+            while m.updates < target:
+                m.after_update(m.update(), checkpoint=False)
+            for carry in m.carries:  # every member's histories start together
+                carry.cut()
+
+
+def population_outs(out: str | Path, seeds: list[int]) -> list[Path]:
+    """Member folders under a population's folder: the same layout as single-seed runs (seed<k>)."""
+    return [Path(out) / f"seed{s}" for s in seeds]
