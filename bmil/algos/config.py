@@ -160,6 +160,9 @@ class RunConfig:
     checkpoint_minutes: float = F(5.0, gt=0)
     log_every: int = F(10, ge=1)  # updates between CSV/TensorBoard rows
     device: str = "cpu"
+    # "bf16": the learning steps' forward passes (belief, actor, critic, D, regularizers) under
+    # torch.autocast in bfloat16, with fp32 master weights and optimizer state; acting stays fp32
+    precision: Literal["fp32", "bf16"] = "fp32"
     threads: int = F(1, ge=0)  # torch threads (small nets: intra-op threads only add overhead here); 0 = torch default
     progress: bool = True
 

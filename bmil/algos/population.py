@@ -128,7 +128,12 @@ class Population:
         def one(params, inp):
             return functional_call(losses, {f"model.{n}": v for n, v in params.items()}, (inp,), {"kind": kind})
 
-        return vmap(one, randomness="error")
+        def cast(params, inp):
+            with torch.autocast(self.params[self.names[0]].device.type, dtype=torch.bfloat16,
+                                enabled=self.cfg.run.precision == "bf16"):
+                return vmap(one, randomness="error")(params, inp)
+
+        return cast
 
     # ---------------------------------------------------------------- one iteration of every seed
     def update(self) -> list[dict]:

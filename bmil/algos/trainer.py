@@ -72,6 +72,10 @@ class Trainer:
         self._load_demos()
         self.model = BMILModel(m, self.obs_dim, self.act_dim,
                                stack_dim=self.obs_dim * m.obs_stack if m.obs_stack > 1 else None).to(self.device)
+        if cfg.run.precision == "bf16":  # autocast lowers matrix products only: write the recurrent cells as such
+            for belief in (self.model.belief, self.model.disc_belief):
+                if hasattr(belief, "fused"):
+                    belief.fused = False
         self.updater = Updater(cfg, self.model, self.device, self.gen)
         self.normalizer = ObsNormalizer(self.obs_dim, r.obs_clip)
         self.bc = cfg.loss.objective == "bc"

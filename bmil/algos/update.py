@@ -183,6 +183,10 @@ class Updater:
         self.disc_opt = torch.optim.RMSprop(self.disc_params, lr=o.disc_lr, alpha=o.alpha, eps=o.eps, foreach=True)
         self.horizons = self.losses.horizons
 
+    def autocast(self):
+        """The learning steps' forward passes in bfloat16 when run.precision="bf16" (no-op otherwise)."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.run.precision == "bf16")
+
     # ---------------------------------------------------------------- schedule and clipping
     def set_lr(self, frac: float) -> float:
         """Both learning rates at ``frac`` of their initial value (linear decay: 1 - update / total)."""
@@ -225,19 +229,21 @@ class Updater:
         model, r = self.model, self.cfg.rollout
         inp = self.losses.inputs(ag, ex)
         seqs = [[ag[k], ex[k]] for k in ("obs", "prev_act", "first")]
-        # beliefs with gradient over the stored windows
-        b = BeliefCarry.unroll_many([agent_carries[0], expert_carries[0]], *seqs) if model.belief is not None \
-            else inp["both"]["obs"][..., :0]
-        db = BeliefCarry.unroll_many([agent_carries[1], expert_carries[1]], *seqs) \
-            if model.disc_belief is not None else None
         inp["labels"] = self.labels(r.num_envs, r.num_expert_streams)
+        with self.autocast():
+            # beliefs with gradient over the stored windows
+            b = BeliefCarry.unroll_many([agent_carries[0], expert_carries[0]], *seqs) if model.belief is not None \
+                else inp["both"]["obs"][..., :0]
+            db = BeliefCarry.unroll_many([agent_carries[1], expert_carries[1]], *seqs) \
+                if model.disc_belief is not None else None
         stats, reward = self.discriminator_step(b, db, inp)
         stats.update(self.policy_step(b, db, inp, reward))
         return stats
 
     def discriminator_step(self, b, db, inp: dict) -> tuple[dict, torch.Tensor]:
         """D's loss and backward pass (its optimizer steps here only with loss.imitation_disc="post_update")."""
-        d_bce, reward, stats = self.losses.discriminator(b, db, inp)
+        with self.autocast():
+            d_bce, reward, stats = self.losses.discriminator(b, db, inp)
         self.disc_opt.zero_grad(set_to_none=True)
         (self.cfg.loss.disc_coef * d_bce).backward()
         if self.cfg.loss.imitation_disc == "post_update":  # D steps before L^IM reads it (unclipped)
@@ -246,7 +252,8 @@ class Updater:
 
     def policy_step(self, b, db, inp: dict, reward) -> dict:
         """The model's loss, backward pass, clip, and its optimizer step (and D's, pre-update)."""
-        total, stats = self.losses.policy(b, db, inp, reward)
+        with self.autocast():
+            total, stats = self.losses.policy(b, db, inp, reward)
         stats = as_floats(stats)
         self._check_finite(total, stats, "in the on-policy update")
         self.model_opt.zero_grad(set_to_none=True)
@@ -261,7 +268,8 @@ class Updater:
     def replay_step(self, bt: dict, carry: BeliefCarry) -> dict:
         """The 1- and k-step regularizers on 32 replayed agent episodes (Algorithm 1, lines 15-17)."""
         staged = BeliefCarry.stage_many([carry], [bt["obs"]], [bt["prev_act"]], [bt["first"]])
-        total, stats, s_end = self.losses.replay({"unroll": staged, "batch": bt})
+        with self.autocast():
+            total, stats, s_end = self.losses.replay({"unroll": staged, "batch": bt})
         BeliefCarry.finish_many([carry], s_end)
         stats = as_floats(stats)
         self._check_finite(total, stats, "in the off-policy update")

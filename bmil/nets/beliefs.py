@@ -102,9 +102,10 @@ class InputEncoder(nn.Module):
 # ---------------------------------------------------------------- recurrent beliefs
 def gru_cell(cell: nn.GRUCell, x, h):
     """nn.GRUCell's function written out in matrix products (torch.func.vmap has no batching rule
-    for the fused cell); the same numbers up to rounding."""
-    gi = nn.functional.linear(x, cell.weight_ih, cell.bias_ih)
-    gh = nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
+    for the fused cell, and autocast lowers only the products); the same numbers up to rounding.
+    The gates are computed in float32 whatever precision the products ran in."""
+    gi = nn.functional.linear(x, cell.weight_ih, cell.bias_ih).float()
+    gh = nn.functional.linear(h, cell.weight_hh, cell.bias_hh).float()
     ir, iz, i_n = gi.chunk(3, -1)
     hr, hz, h_n = gh.chunk(3, -1)
     r, z = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
@@ -115,7 +116,8 @@ def gru_cell(cell: nn.GRUCell, x, h):
 def lstm_cell(cell: nn.LSTMCell, x, hc):
     """nn.LSTMCell's function in matrix products (for vmap, as :func:`gru_cell`)."""
     h, c = hc
-    g = nn.functional.linear(x, cell.weight_ih, cell.bias_ih) + nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
+    g = (nn.functional.linear(x, cell.weight_ih, cell.bias_ih).float()
+         + nn.functional.linear(h, cell.weight_hh, cell.bias_hh).float())
     i, f, gg, o = g.chunk(4, -1)
     c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
     return torch.sigmoid(o) * torch.tanh(c), c
@@ -129,7 +131,7 @@ class GRUBelief(nn.Module):
         self.encoder = encoder
         self.cell = nn.GRUCell(encoder.out_dim, hidden)
         self.hidden = hidden
-        self.fused = True  # False: the cell in matrix products, for torch.func.vmap (populations)
+        self.fused = True  # False: the cell in matrix products (populations' vmap, bf16 autocast)
 
     def _cell(self, x, h):
         return self.cell(x, h) if self.fused else gru_cell(self.cell, x, h)
@@ -161,7 +163,7 @@ class LSTMBelief(nn.Module):
         self.encoder = encoder
         self.cell = nn.LSTMCell(encoder.out_dim, hidden)
         self.hidden = hidden
-        self.fused = True  # False: the cell in matrix products, for torch.func.vmap (populations)
+        self.fused = True  # False: the cell in matrix products (populations' vmap, bf16 autocast)
 
     def initial_state(self, B: int, device=None):
         return (torch.zeros(B, self.hidden, device=device), torch.zeros(B, self.hidden, device=device))
