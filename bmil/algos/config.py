@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -263,8 +264,8 @@ def _conforms(tp, value, meta: dict) -> tuple[bool, object]:
     if tp is int:
         ok = isinstance(value, int) and not isinstance(value, bool)
         return ok and _in_range(value, meta), value
-    if tp is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is float:  # finite: NaN and infinity are no setting (and no valid JSON in config.json)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
         return ok and _in_range(float(value), meta), float(value) if ok else value
     if tp is str:
         return isinstance(value, str), value
@@ -305,8 +306,11 @@ def check_value(cls, name: str, value, label: str):
 def parse_text(cls, name: str, text: str, label: str):
     """A command-line value (``--set label=text``) converted to the field's type and checked."""
     tp = _hint(cls, name)
+    optional_str = set(typing.get_args(tp)) == {str, type(None)}
     if tp is str or typing.get_origin(tp) is Literal:
         value = text  # strings need no quotes on the command line
+    elif optional_str:  # a path: the text itself (a file may be called 123), or null
+        value = None if text.lower() in ("null", "none") else text
     else:
         try:
             value = json.loads(text)
@@ -329,6 +333,9 @@ def _field(cfg: "TrainConfig", key: str):
     sec, _, name = key.partition(".")
     if sec in TrainConfig.SECTIONS and name:
         cls, obj = _section_class(sec), getattr(cfg, sec)
+    elif key in ("algo", "task"):  # the preset and the task shape the other fields: chosen by their flags
+        raise ConfigError(f"{key} is not set with --set: give --{key} (the {'preset' if key == 'algo' else 'task'} "
+                          f"also sets other fields)")
     elif not name and key in {f.name for f in dataclasses.fields(TrainConfig)} and key not in TrainConfig.SECTIONS:
         cls, obj, name = TrainConfig, cfg, key
     else:
