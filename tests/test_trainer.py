@@ -239,3 +239,122 @@ def test_networks_read_executed_actions(tmp_path, clip):
         tr.collector.collect()
     inside = all((np.abs(a) <= high).all() for _, a in tr.replay.episodes)
     assert inside == clip
+
+
+# ---------------------------------------------------------------- the run folder
+def tiny_config(updates: int, **sets):
+    """small_config for ``updates`` updates of 20 agent steps, a 2-episode final evaluation, a row per update."""
+    cfg = small_config(**{"run.final_eval_episodes": 2, "run.log_every": 1, **sets})
+    cfg.run.timesteps = 4 * 5 * updates
+    return cfg
+
+
+HOLD_LOCK = ("import sys, time; from bmil.utils.lock import FolderLock; FolderLock(sys.argv[1]).acquire(); "
+             "print('locked', flush=True); time.sleep(120)")
+
+
+def test_a_folder_locked_by_another_process_is_refused(tmp_path):
+    import os
+
+    from bmil.utils.lock import LockError
+
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        tr = Trainer(tiny_config(2), out)
+        with pytest.raises(LockError, match=rf"{out} is in use by another bmil process: PID {holder.pid} on host "):
+            tr.train()
+        assert [p.name for p in out.iterdir()] == [".lock"]  # nothing of the run was written
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+
+
+def test_temporary_files_of_a_killed_writer_are_removed_on_start(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    stale = [".checkpoint.pt.k3j_x9Qa.tmp", ".metrics.csv.abcdefgh.tmp"]
+    for name in stale + ["notes.tmp"]:
+        (out / name).write_bytes(b"half a file")
+    Trainer(tiny_config(1), out).train()
+    printed = capsys.readouterr().out
+    for name in stale:
+        assert not (out / name).exists() and f"removed {name}, left by a writer that was killed" in printed
+    assert (out / "notes.tmp").exists() and (out / "summary.json").exists()
+
+
+def _scalars(tb, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tb), size_guidance={"scalars": 0})  # keep every point
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+
+def test_tensorboard_and_csv_show_each_step_once_after_a_crash_and_resume(tmp_path, monkeypatch):
+    """A run checkpointed at update 6 dies in update 9, after logging 7 and 8; the resumed run logs them
+    again. TensorBoard (EventAccumulator applies the purge marker of the resumed writer) and metrics.csv
+    then hold each update once, with the values of the run that produced the checkpoint's state."""
+    import csv as csvmod
+
+    out = tmp_path / "run"
+    cfg = tiny_config(12, **{"run.checkpoint_minutes": 1000})
+    update = Trainer.update
+
+    def crashing(self):
+        stats = update(self)
+        if self.updates == 6:
+            self.save_checkpoint()
+        if self.updates == 9:
+            raise RuntimeError("killed")
+        return stats
+
+    with monkeypatch.context() as m:
+        m.setattr(Trainer, "update", crashing)
+        with pytest.raises(RuntimeError, match="killed"):
+            Trainer(cfg, out).train()
+    first = dict(_scalars(out / "tb", "disc_loss"))
+    assert sorted(first) == [20 * u for u in range(1, 9)]  # 7 and 8 were logged after the checkpoint
+    t0 = int(time.time())
+    while int(time.time()) == t0:  # event files are named by the second they were opened in
+        time.sleep(0.05)
+    Trainer(cfg, out).train(resume=True)
+    steps = [s for s, _ in _scalars(out / "tb", "disc_loss")]
+    assert steps == [20 * u for u in range(1, 13)]  # strictly increasing, none lost, none twice
+    values = dict(_scalars(out / "tb", "disc_loss"))
+    assert all(values[s] == first[s] for s in range(20, 140, 20))  # kept from the first run: steps 1..6
+    with open(out / "metrics.csv") as f:
+        rows = list(csvmod.DictReader(f))
+    assert [int(r["update"]) for r in rows] == list(range(1, 13))
+    assert [int(r["agent_steps"]) for r in rows] == steps
+    for r in rows:
+        assert float(r["disc_loss"]) == pytest.approx(values[int(r["agent_steps"])], rel=1e-6)  # float32 in TB
+
+
+def test_metrics_csv_gains_columns_that_appear_later(tmp_path, monkeypatch):
+    """The replay's terms first appear once 30 episodes exist: the header widens, earlier rows keep their
+    values and leave the new columns empty, the evaluation columns stay last."""
+    import csv as csvmod
+
+    from bmil.algos.logger import EVAL_FIELDS, RunLogger
+
+    logged = []
+    log = RunLogger.log
+    monkeypatch.setattr(RunLogger, "log", lambda self, row, *a: (logged.append(dict(row)), log(self, row, *a))[1])
+    out = tmp_path / "run"
+    Trainer(tiny_config(20, **{"rollout.replay_streams": 30}), out).train()
+    late = [k for k in logged[-1] if k.startswith("reg_replay_")]
+    assert set(late) >= {"reg_replay_forward_1", "reg_replay_inverse_6", "reg_replay_action_6"}
+    assert not any(k in logged[0] for k in late)  # replay started after the first row
+    start = next(i for i, r in enumerate(logged) if late[0] in r)
+    with open(out / "metrics.csv") as f:
+        reader = csvmod.DictReader(f)
+        header, rows = reader.fieldnames, list(reader)
+    assert header[-2:] == list(EVAL_FIELDS) and set(late) <= set(header) and len(header) == len(set(header))
+    assert len(rows) == len(logged) == 20
+    for i, (row, want) in enumerate(zip(rows, logged)):
+        for k in late:
+            assert (row[k] == "") == (i < start)
+        for k, v in want.items():
+            assert row[k] == str(v), (i, k)  # what was logged, unchanged by the rewrites
