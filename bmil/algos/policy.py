@@ -102,7 +102,9 @@ class BMILPolicy:
         except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
             raise ValueError(f"{file} is not a bmil policy file ({type(e).__name__}); expected {what}") from None
         if not isinstance(s, dict) or "model" not in s or "obs_dim" not in s:
-            kind = "a training checkpoint" if isinstance(s, dict) and "model_opt" in s else "not a bmil policy"
+            # a checkpoint holds the optimizers: "updater" (format 2) or "model_opt" (format 1)
+            ckpt = isinstance(s, dict) and ("updater" in s or "model_opt" in s)
+            kind = "a training checkpoint" if ckpt else "not a bmil policy"
             raise ValueError(f"{file} is {kind}; expected {what}")
         cfg = TrainConfig.from_dict(s["config"])
         st = s.get("stack", 1)
