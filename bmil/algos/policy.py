@@ -10,6 +10,7 @@ ones the trainer's rollout uses, so a loaded policy acts exactly as it did in tr
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,8 +188,9 @@ class BMILPolicy:
         net = ActingNetwork(self)
         n = 2
         st = self.initial_state(n)
-        example = (torch.zeros(n, self.model.obs_dim), st.prev_action.cpu(), *net.flat(st.belief), torch.ones(n))
-        traced = torch.jit.trace(net.cpu(), example, check_trace=False)
+        example = (torch.zeros(n, self.model.obs_dim), st.prev_action.cpu(), *[x.cpu() for x in net.flat(st.belief)],
+                   torch.ones(n))
+        traced = torch.jit.trace(net, example, check_trace=False)
         path = Path(path)
         atomic_write(path, lambda p: traced.save(str(p)))
         return path
@@ -203,7 +205,8 @@ class ActingNetwork(nn.Module):
         super().__init__()
         if policy.model.cfg.obs_stack > 1:
             raise ValueError("export supports belief and plain feed-forward policies, not observation stacks")
-        self.model = policy.model
+        # a frozen copy on the CPU: exporting leaves the policy (maybe the trainer's live model) as it was
+        self.model = copy.deepcopy(policy.model).cpu().eval().requires_grad_(False)
         rms = policy.normalizer.rms
         self.register_buffer("mean", torch.as_tensor(rms.mean, dtype=torch.float32))
         self.register_buffer("std", torch.as_tensor(np.sqrt(rms.var + 1e-8), dtype=torch.float32))
