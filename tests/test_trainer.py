@@ -332,6 +332,34 @@ def test_tensorboard_and_csv_show_each_step_once_after_a_crash_and_resume(tmp_pa
         assert float(r["disc_loss"]) == pytest.approx(values[int(r["agent_steps"])], rel=1e-6)  # float32 in TB
 
 
+def test_a_fresh_start_hides_an_attempt_killed_before_its_first_checkpoint(tmp_path, monkeypatch):
+    import csv as csvmod
+
+    out = tmp_path / "run"
+    cfg = tiny_config(5, **{"run.checkpoint_minutes": 1000})
+    update = Trainer.update
+
+    def crashing(self):
+        if self.updates == 3:
+            raise RuntimeError("killed")
+        return update(self)
+
+    with monkeypatch.context() as m:
+        m.setattr(Trainer, "update", crashing)
+        with pytest.raises(RuntimeError, match="killed"):
+            Trainer(cfg, out).train()
+    assert not (out / "checkpoint.pt").exists() and len(_scalars(out / "tb", "disc_loss")) == 3
+    t0 = int(time.time())
+    while int(time.time()) == t0:
+        time.sleep(0.05)
+    Trainer(cfg, out).train(resume=True)  # nothing to resume: a fresh run
+    with open(out / "metrics.csv") as f:
+        rows = list(csvmod.DictReader(f))
+    got = _scalars(out / "tb", "disc_loss")
+    assert [s for s, _ in got] == [int(r["agent_steps"]) for r in rows] == [20, 40, 60, 80, 100]
+    assert [v for _, v in got] == pytest.approx([float(r["disc_loss"]) for r in rows], rel=1e-6)
+
+
 def test_metrics_csv_gains_columns_that_appear_later(tmp_path, monkeypatch):
     """The replay's terms first appear once 30 episodes exist: the header widens, earlier rows keep their
     values and leave the new columns empty, the evaluation columns stay last."""

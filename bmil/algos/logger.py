@@ -19,7 +19,8 @@ class RunLogger:
 
     On resume the rows logged after the checkpoint are dropped from metrics.csv (they are logged
     again), and TensorBoard purges the events after the resumed step, so each step shows once (the
-    checkpoint's own step was logged before it was written, and is not logged again)."""
+    checkpoint's own step was logged before it was written, and is not logged again). A fresh run
+    in a folder that an attempt without a checkpoint left drops that attempt's rows and events."""
 
     def __init__(self, out: Path, total: int, progress_at: int, step_at: int, show_progress: bool, resumed: bool,
                  update_at: int):
@@ -27,7 +28,8 @@ class RunLogger:
         self.fields = self._trim(update_at) if resumed else None
         if not resumed and self.csv_path.exists():
             self.csv_path.unlink()  # a fresh run (no checkpoint): rows of an earlier attempt are not this run's
-        self.writer = SummaryWriter(str(out / "tb"), purge_step=step_at + 1 if resumed else None)
+        # a fresh run purges every step of an earlier attempt's event files (killed before its first checkpoint)
+        self.writer = SummaryWriter(str(out / "tb"), purge_step=step_at + 1 if resumed else 0)
         self.bar = tqdm(total=total, initial=progress_at, unit="step", disable=not show_progress,
                         dynamic_ncols=True, smoothing=0.05)
 
