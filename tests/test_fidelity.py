@@ -182,7 +182,7 @@ def _onestep_batch(c=2, B=3):
 @pytest.mark.parametrize("mode", ["first_obs", "mask"])
 def test_inverse_target_at_an_episode_start(mode):
     b = _onestep_batch()
-    w = _updater(**{"loss.inverse_first": mode})._onestep_windows(b)
+    w = _updater(**{"loss.inverse_first": mode}).losses.onestep_windows(b)
     f = lambda x: x.reshape(-1, *x.shape[2:])
     start = f(b["first"]) > 0.5
     assert start.tolist() == [True, False, False, False, True, False]
@@ -206,8 +206,8 @@ def test_masked_mean_counts_masked_entries_or_not():
     group = torch.tensor([True, True, False])  # a group's mean counts its own rows
     assert L.masked_mse(pred, tgt, mask & group, rows=group).item() == pytest.approx(1 / 2)
     assert L.masked_mse(pred, tgt, torch.zeros(3, dtype=torch.bool)).item() == 0.0
-    assert _updater(**{"loss.reg_mask_mean": "all"}).count_masked is True
-    assert _updater(**{"loss.reg_mask_mean": "valid"}).count_masked is False
+    assert _updater(**{"loss.reg_mask_mean": "all"}).losses.count_masked is True
+    assert _updater(**{"loss.reg_mask_mean": "valid"}).losses.count_masked is False
 
 
 def test_onpolicy_regularizer_mean(tmp_path):
