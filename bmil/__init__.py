@@ -5,3 +5,7 @@ __version__ = "0.1.0"
 from bmil.envs import register_all as _register_all
 
 _register_all()
+
+from bmil.algos.policy import BMILPolicy  # noqa: E402  (after the tasks are registered)
+
+__all__ = ["BMILPolicy"]
