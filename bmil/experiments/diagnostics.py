@@ -58,11 +58,61 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     return out
 
 
+def _fmt(v, nd=0):
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def markdown(groups: list[tuple[str, list[Path]]]) -> str:
+    """One row per run, then each group's mean over its runs, of the figures a study compares."""
+    head = ("| config | seed | steps | final (episodes) | deterministic | paper metric, last 1% | periodic evals, "
+            "second half: mean [min, max], std | D acc agent / expert, last third | both >= 0.95, last third | "
+            "policy std |")
+    lines = [head, "|---" * 10 + "|"]
+    means = []
+    for label, runs in groups:
+        ds = [run_diagnostics(r) for r in runs]
+        for d in ds:
+            fin = f"{_fmt(d.get('final'))} +- {_fmt(d.get('final_std'))} ({d.get('final_episodes')})" \
+                if "final" in d else "running"
+            lines.append(
+                f"| {label} | {d.get('seed', Path(d['run']).name)} | {d['agent_steps'] / 1e6:.2f}M | {fin} | "
+                f"{_fmt(d.get('deterministic'))} | {_fmt(d.get('paper_metric_last1pct'))} | "
+                f"{_fmt(d.get('late_eval_mean'))} [{_fmt(d.get('late_eval_min'))}, {_fmt(d.get('late_eval_max'))}], "
+                f"{_fmt(d.get('late_eval_std'))} | {_fmt(d.get('disc_acc_agent_last_third'), 2)} / "
+                f"{_fmt(d.get('disc_acc_expert_last_third'), 2)} | {_fmt(d.get('saturated_share_last_third'), 3)} | "
+                f"{_fmt(d.get('policy_std_last_third'), 2)} |")
+        done = [d for d in ds if "final" in d]
+        if done:
+            mean = lambda k: float(np.mean([d[k] for d in done if d.get(k) is not None])) if any(
+                d.get(k) is not None for d in done) else None
+            sd = float(np.std([d["final"] for d in done], ddof=1)) if len(done) > 1 else None
+            means.append(f"| {label} | {len(done)} | {_fmt(mean('final'))}" + (f" +- {_fmt(sd)}" if sd else "")
+                         + f" | {_fmt(mean('deterministic'))} | {_fmt(mean('paper_metric_last1pct'))} | "
+                         f"{_fmt(mean('late_eval_std'))} | {_fmt(mean('saturated_share_last_third'), 3)} |")
+    out = "\n".join(lines)
+    if means:
+        out += ("\n\nMeans over each config's finished runs (final: mean +- std over seeds):\n\n"
+                "| config | seeds | final | deterministic | paper metric, last 1% | std of late periodic evals | "
+                "both >= 0.95, last third |\n|---|---|---|---|---|---|---|\n" + "\n".join(means))
+    return out + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+")
+    p.add_argument("runs", nargs="+", help="run folders, or LABEL=FOLDER with FOLDER holding seed<k> run folders "
+                                           "(with --markdown)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--markdown", action="store_true", help="a study table: one row per run, then each label's means")
     a = p.parse_args(argv)
+    if a.markdown:
+        groups = []
+        for item in a.runs:
+            label, _, folder = item.rpartition("=")
+            folder = Path(folder)
+            runs = sorted(d for d in folder.glob("seed*") if (d / "metrics.csv").exists()) or [folder]
+            groups.append((label or folder.name, runs))
+        print(markdown(groups), end="")
+        return 0
     rows = [run_diagnostics(r) for r in a.runs]
     print(json.dumps(rows, indent=2 if not a.json else None))
     return 0
