@@ -63,7 +63,8 @@ class ExpertConfig:
     # 2543 on 5 episodes, 1952 on 20); evaluation is inference only, cheap next to 10k updates
     eval_episodes: int = 20
     checkpoint_minutes: float = 10.0
-    # stop once a 20-episode evaluation reaches target * (1 + margin), or stop_return if set
+    # stop once a 20-episode evaluation reaches target + |target| * margin (3% above it, for negative
+    # returns too, as Pendulum-v1's), or stop_return if set
     # (the pendulums' targets sit next to their maximum return, so they stop at a fixed value)
     stop_margin: float = 0.03
     stop_return: float | None = None
@@ -76,7 +77,7 @@ class ExpertConfig:
     target: float | None = None
 
     def stop_at(self, target: float) -> float:
-        return self.stop_return if self.stop_return is not None else target * (1 + self.stop_margin)
+        return self.stop_return if self.stop_return is not None else target + abs(target) * self.stop_margin
 
 
 def default_config(task: str, **overrides) -> ExpertConfig:
