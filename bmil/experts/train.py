@@ -273,7 +273,12 @@ def train_expert(cfg: ExpertConfig, out: str | Path, resume: bool = False, progr
     finally:
         bar.close()
     policy_cls = type(model.policy)
-    best = policy_cls.load(out / "best_policy.pt", device="cpu") if (out / "best_policy.pt").exists() else model.policy
+    if not (out / "best_policy.pt").exists():
+        # a budget shorter than eval_every ends before any evaluation: the last policy is the best there is,
+        # and the folder stays an expert folder that `bmil demos record --policy` reads
+        model.policy.save(out / "best_policy.pt")
+        state["best_steps"] = int(model.num_timesteps)
+    best = policy_cls.load(out / "best_policy.pt", device="cpu")
     final = evaluate_policy(best, spec.env_id, 20)
     best_at = state.get("best_steps")
     if best_at is None and state["evals"]:  # runs from before best_steps was recorded
