@@ -29,7 +29,14 @@ def plot_run(run_dir: str | Path) -> Path:
     import numpy as np
 
     run_dir = Path(run_dir)
-    c = _read(run_dir / "metrics.csv")
+    out = run_dir / "training.png"
+    c = _read(run_dir / "metrics.csv") if (run_dir / "metrics.csv").exists() else {}
+    if "agent_steps" not in c:  # a run of fewer than run.log_every updates logs no row
+        fig = plt.figure(figsize=(6, 2))
+        fig.text(0.5, 0.5, "no metrics logged: the run had fewer updates than run.log_every", ha="center")
+        fig.savefig(out, dpi=90)
+        plt.close(fig)
+        return out
     x = np.asarray(c["agent_steps"])
     xlabel = "agent steps"
     if not np.nanmax(x, initial=0) and "bc_samples" in c:  # behavioural cloning takes no agent steps
@@ -55,7 +62,6 @@ def plot_run(run_dir: str | Path) -> Path:
     ax[2].set(title="loss terms (absolute value)", xlabel=xlabel, yscale="log")
     ax[2].legend(fontsize=6, ncol=2)
     fig.tight_layout()
-    out = run_dir / "training.png"
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
