@@ -6,9 +6,9 @@ import json
 
 
 def cmd_sweep(args) -> None:
-    from bmil.experiments.sweep import parse_seeds, plan, sweep
+    from bmil.experiments.sweep import parse_seeds, plan, split_names, sweep
 
-    specs = plan(args.algos.split(","), args.tasks.split(","), parse_seeds(args.seeds), args.timesteps, args.out,
+    specs = plan(split_names(args.algos), split_names(args.tasks), parse_seeds(args.seeds), args.timesteps, args.out,
                  args.set, args.eval_episodes, args.demos)
     results = sweep(specs, args.out, backend=args.backend, workers=args.workers, address=args.address,
                     cpus_per_run=args.cpus_per_run)
@@ -70,7 +70,7 @@ def add_commands(sub) -> None:
     s.set_defaults(func=cmd_publish)
     s = sub.add_parser("sweep", help="run a grid of algorithms x tasks x seeds, locally or on Ray (resumable)")
     s.add_argument("--algos", required=True, help="comma-separated presets, e.g. bmil,gail-rf")
-    s.add_argument("--tasks", required=True, help="comma-separated tasks, e.g. Hopper-P,Walker2d-P")
+    s.add_argument("--tasks", required=True, help="comma-separated tasks, e.g. Hopper-P,Walker2d-P,Pendulum-v1[0,1]")
     s.add_argument("--seeds", default="0", help="e.g. 0-4 or 0,2,3")
     s.add_argument("--timesteps", type=int, required=True, help="agent steps per run")
     s.add_argument("--out", required=True)

@@ -52,6 +52,19 @@ class RunSpec:
         return "partial" if (d / "checkpoint.pt").exists() else "new"
 
 
+def split_names(text: str) -> list[str]:
+    """'Hopper-P,Pendulum-v1[0,1]' -> ['Hopper-P', 'Pendulum-v1[0,1]']: commas inside a view's brackets
+    belong to the view."""
+    names, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += {"[": 1, "]": -1}.get(ch, 0)
+        if ch == "," and depth == 0:
+            names.append(text[start:i])
+            start = i + 1
+    names.append(text[start:])
+    return [n.strip() for n in names if n.strip()]
+
+
 def parse_seeds(text: str) -> list[int]:
     """'0-4' -> [0, 1, 2, 3, 4]; '0,3,7' -> [0, 3, 7]."""
     seeds = []
