@@ -158,6 +158,9 @@ def main() -> None:
     p.add_argument("--env-backend", default="gymnasium", choices=["gymnasium", "envpool"])
     p.add_argument("--threads", type=int, default=1, help="torch threads of the trainer (run.threads)")
     p.add_argument("--device", default="cpu", help="run.device of the trainer, e.g. cuda")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="config overrides of the BMIL and GAIL runs, e.g. run.precision=bf16")
+    p.add_argument("--no-gail", action="store_true")
     p.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--demos", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -174,17 +177,19 @@ def main() -> None:
     demos = demos_for(a.task, tmp)
     res = {"task": a.task, "num_envs": a.num_envs, "seconds": a.seconds, "commit": git_commit(),
            "demos": "shipped" if demos is None else "random-action stand-in", "cpus": os.cpu_count()}
-    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}", f"run.threads={a.threads}", f"run.device={a.device}"]
+    sets = [f"rollout.env_backend={a.env_backend}", f"rollout.num_envs={a.num_envs}", f"run.threads={a.threads}",
+            f"run.device={a.device}", *a.set]
+    res["sets"] = a.set
     res["env_backend"], res["threads"], res["device"] = a.env_backend, a.threads, a.device
     if a.device != "cpu":
         res["device_name"] = torch.cuda.get_device_name() if a.device.startswith("cuda") else a.device
     res["limit_steps_per_s"] = limit(a.task, a.num_envs, a.seconds, a.env_backend)
     res["bmil_steps_per_s"] = trainer_rate("bmil", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
-    res["gail_steps_per_s"] = trainer_rate("gail", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
+    res["gail_steps_per_s"] = None if a.no_gail else trainer_rate("gail", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
     res["peer_steps_per_s"] = None if a.no_peer else peer_rate(a.task, a.num_envs, a.seconds)
     res["peer"] = "sb3-contrib RecurrentPPO (MlpLstmPolicy, n_steps=32)"
     res["bmil_vs_limit"] = res["bmil_steps_per_s"] / res["limit_steps_per_s"]
-    res["gail_vs_limit"] = res["gail_steps_per_s"] / res["limit_steps_per_s"]
+    res["gail_vs_limit"] = res["gail_steps_per_s"] / res["limit_steps_per_s"] if res["gail_steps_per_s"] else None
     if res["peer_steps_per_s"]:
         res["bmil_vs_peer"] = res["bmil_steps_per_s"] / res["peer_steps_per_s"]
     if not a.no_memory:
@@ -200,7 +205,8 @@ def main() -> None:
               f"commit {res['commit'][:12]}")
         print(f"  limit (random actions)  {res['limit_steps_per_s']:9.0f} steps/s")
         print(f"  BMIL (full loop)        {res['bmil_steps_per_s']:9.0f} steps/s  ({res['bmil_vs_limit']:.2f} of the limit)")
-        print(f"  GAIL (same trainer)     {res['gail_steps_per_s']:9.0f} steps/s  ({res['gail_vs_limit']:.2f} of the limit)")
+        if res["gail_steps_per_s"]:
+            print(f"  GAIL (same trainer)     {res['gail_steps_per_s']:9.0f} steps/s  ({res['gail_vs_limit']:.2f} of the limit)")
         if res["peer_steps_per_s"]:
             print(f"  RecurrentPPO (sb3)      {res['peer_steps_per_s']:9.0f} steps/s")
         if "memory" in res:
