@@ -94,7 +94,7 @@ def trainer_rate(algo: str, task: str, seconds: float, demos: str | None, warmup
         while time.perf_counter() - t0 < seconds:
             tr.update()
         rate = (tr.agent_steps - s0) / (time.perf_counter() - t0)
-        return {"steps_per_s": rate, "replay_episodes": len(tr.replay)}
+        return {"steps_per_s": rate, "replay_episodes": len(tr.replay) if tr.replay is not None else 0}
 
 
 def peer_rate(task: str, num_envs: int, seconds: float) -> float | None:
