@@ -294,9 +294,16 @@ def _curves(runs, tasks, algos, out: Path) -> Path:
     return path
 
 
+def _normalizable(finals, task) -> bool:
+    """Dividing by the expert's return is a normalisation only when that return is positive
+    (Pendulum's returns are negative: the ratio would read upside down)."""
+    return all(x["expert_return"] > 0 for (t, _), ss in finals.items() if t == task for x in ss)
+
+
 def _aggregate(finals, tasks, algos, out: Path):
     """rliable interval estimates of expert-normalized final scores across tasks."""
     score = {}
+    tasks = [t for t in tasks if _normalizable(finals, t)]
     for algo in algos:
         cols = []
         for task in tasks:
@@ -385,7 +392,9 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
         cells = []
         for algo in algos:
             s = finals.get((task, algo), [])
-            cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.3f}" if s else "-")
+            ok = s and _normalizable(finals, task)
+            cells.append(f"{np.mean([x['final_return_mean'] / x['expert_return'] for x in s]):.3f}" if ok else
+                         "n/a (expert return <= 0)" if s else "-")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     lines += _discriminator(runs, tasks, algos)
     if tasks:
