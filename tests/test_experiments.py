@@ -164,3 +164,25 @@ def test_runs_of_different_budgets_are_not_pooled(tmp_path):
     runs, _ = collect([tmp_path])
     # the longest runs keep the name; the shorter bmil runs are one column of their own
     assert sorted(r["algo"] for r in runs) == ["bmil", "bmil @2M", "bmil @2M", "gail"]
+
+
+def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
+    """`bmil publish`: summary, config, gzipped metrics and the acting networks only; the published
+    policy acts exactly as the run's own, and reports read the gzipped metrics."""
+    from bmil.algos.policy import BMILPolicy
+    from bmil.cli import main
+    from bmil.experiments.diagnostics import run_diagnostics
+
+    assert main(["publish", str(finished_run), "--results", str(tmp_path / "results")]) == 0
+    dest = tmp_path / "results" / "bmil" / "InvertedPendulum-P" / "seed0"
+    assert sorted(p.name for p in dest.iterdir()) == ["config.json", "metrics.csv.gz", "model.pt", "summary.json"]
+    full, pub = BMILPolicy.load(finished_run), BMILPolicy.load(dest)
+    assert (dest / "model.pt").stat().st_size < (finished_run / "model.pt").stat().st_size
+    obs = np.random.default_rng(0).normal(size=(5, full.model.obs_dim)).astype(np.float32)
+    a1, s1 = full.predict(obs, deterministic=True)
+    a2, s2 = pub.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    d = run_diagnostics(dest)
+    assert d["agent_steps"] == 400 and d["final"] == json.loads((finished_run / "summary.json").read_text())["final_return_mean"]
+    assert main(["publish", str(tmp_path / "nothing")]) == 2
+    assert "only finished runs are published" in capsys.readouterr().err

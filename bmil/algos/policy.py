@@ -28,6 +28,7 @@ from bmil.nets.model import BMILModel
 from bmil.utils.io import atomic_write
 
 MODEL_FILE = "model.pt"
+ACTING = ("belief.", "actor.")  # the parameters a policy acts with
 
 
 def act(model: BMILModel, obs, prev_act, state, first, obs_in, generator=None, deterministic: bool = False):
@@ -110,7 +111,12 @@ class BMILPolicy:
         cfg = TrainConfig.from_dict(s["config"])
         st = s.get("stack", 1)
         model = BMILModel(cfg.model, s["obs_dim"], s["act_dim"], stack_dim=s["obs_dim"] * st if st > 1 else None)
-        model.load_state_dict(s["model"])
+        if s.get("acting_only"):  # the other networks keep their initial weights; they do not act
+            missing = model.load_state_dict(s["model"], strict=False).missing_keys
+            if any(k.startswith(ACTING) for k in missing):
+                raise ValueError(f"{file} lacks acting weights: {[k for k in missing if k.startswith(ACTING)][:3]}")
+        else:
+            model.load_state_dict(s["model"])
         norm = ObsNormalizer(s["obs_dim"], cfg.rollout.obs_clip)
         norm.load(s["obs_rms"])
         if "action_space" in s:
@@ -121,13 +127,18 @@ class BMILPolicy:
             env.close()
         return cls(model.to(device), norm, cfg, obs_space, act_space, seed)
 
-    def save(self, path: str | Path) -> Path:
-        """Weights, normalisation, config and spaces: what ``load`` needs (no optimizer, no replay)."""
+    def save(self, path: str | Path, acting_only: bool = False) -> Path:
+        """Weights, normalisation, config and spaces: what ``load`` needs (no optimizer, no replay).
+        ``acting_only`` keeps only the networks acting needs (belief and actor; not the critic, the
+        discriminator or the regularizers), for compact published results."""
         path = Path(path)
         file = path / MODEL_FILE if path.suffix != ".pt" else path
         m = self.model
-        state = {"config": self.config.to_dict(), "model": m.state_dict(), "obs_dim": m.obs_dim, "act_dim": m.act_dim,
-                 "stack": m.cfg.obs_stack, "obs_rms": self.normalizer.state(),
+        weights = m.state_dict()
+        if acting_only:
+            weights = {k: v for k, v in weights.items() if k.startswith(ACTING)}
+        state = {"config": self.config.to_dict(), "model": weights, "obs_dim": m.obs_dim, "act_dim": m.act_dim,
+                 "stack": m.cfg.obs_stack, "obs_rms": self.normalizer.state(), "acting_only": acting_only,
                  "observation_space": self.observation_space, "action_space": self.action_space}
         atomic_write(file, lambda p: torch.save(state, p))
         return file

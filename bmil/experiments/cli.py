@@ -51,20 +51,48 @@ def cmd_video(args) -> None:
 
 
 def cmd_publish(args) -> None:
-    """Copy what a finished run's results need (no checkpoint, no TensorBoard logs) to results/."""
+    """Copy a finished run's results, compactly, to results/ (no checkpoint, no TensorBoard logs):
+    summary.json, config.json, probe.json, metrics.csv.gz (numbers to 6 significant digits), and
+    model.pt with the acting networks only (belief and actor; `bmil eval` and BMILPolicy.load read
+    it). training.png is left out: `bmil report` draws the curves from the metrics."""
+    import csv
+    import gzip
+    import io
     import shutil
     from pathlib import Path
 
-    from bmil.utils.io import read_json
+    from bmil.algos.policy import BMILPolicy
+    from bmil.utils.io import atomic_write, read_json
 
     run = Path(args.run)
+    if not (run / "summary.json").exists():
+        raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
     s = read_json(run / "summary.json")
     dest = Path(args.results) / s["algo"] / s["task"] / f"seed{s['seed']}"
     dest.mkdir(parents=True, exist_ok=True)
-    for name in ("summary.json", "config.json", "metrics.csv", "model.pt", "training.png", "probe.json"):
+    for name in ("summary.json", "config.json", "probe.json"):
         if (run / name).exists():
             shutil.copyfile(run / name, dest / name)
-    print(f"published {run} -> {dest}")
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    with open(run / "metrics.csv") as f:
+        for i, row in enumerate(csv.reader(f)):
+            w.writerow(row if i == 0 else [_six_digits(v) for v in row])
+    data = gzip.compress(buf.getvalue().encode(), 9, mtime=0)  # no timestamp: the same bytes each time
+    atomic_write(dest / "metrics.csv.gz", lambda p: p.write_bytes(data))
+    for stale in ("metrics.csv", "training.png"):
+        (dest / stale).unlink(missing_ok=True)
+    BMILPolicy.load(run).save(dest / "model.pt", acting_only=True)
+    size = sum(f.stat().st_size for f in dest.iterdir()) / 1e6
+    print(f"published {run} -> {dest} ({size:.1f} MB)")
+
+
+def _six_digits(v: str) -> str:
+    try:
+        f = float(v)
+    except ValueError:
+        return v
+    return str(int(f)) if f.is_integer() and abs(f) < 1e15 else f"{f:.6g}"
 
 
 def add_commands(sub) -> None:

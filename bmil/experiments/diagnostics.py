@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bmil.experiments.plots import _read
+from bmil.experiments.plots import _read, metrics_file
 from bmil.utils.io import read_json
 
 SATURATED = 0.95  # both D accuracies at or above this: D separates agent from expert (nearly) always
@@ -25,7 +25,7 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     """Figures of a run folder (metrics.csv, and summary.json when finished). ``late_from``: the
     fraction of the run after which evaluations count as late (for their spread)."""
     run = Path(run)
-    c = _read(run / "metrics.csv")
+    c = _read(metrics_file(run))
     steps = np.asarray(c["agent_steps"])
     total = steps[-1] if len(steps) else 0
     out = {"run": str(run), "agent_steps": int(total)}
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
         for item in a.runs:
             label, _, folder = item.rpartition("=")
             folder = Path(folder)
-            runs = sorted(d for d in folder.glob("seed*") if (d / "metrics.csv").exists()) or [folder]
+            runs = sorted(d for d in folder.glob("seed*") if metrics_file(d).exists()) or [folder]
             groups.append((label or folder.name, runs))
         print(markdown(groups), end="")
         return 0

@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import csv
+import gzip
 from pathlib import Path
 
 
+def metrics_file(run_dir: str | Path) -> Path:
+    """A run's metrics: metrics.csv, or metrics.csv.gz in published results."""
+    p = Path(run_dir) / "metrics.csv"
+    return p if p.exists() or not p.with_suffix(".csv.gz").exists() else p.with_suffix(".csv.gz")
+
+
 def _read(path: Path) -> dict[str, list]:
-    with open(path) as f:
+    path = Path(path)
+    with (gzip.open(path, "rt") if path.suffix == ".gz" else open(path)) as f:
         rows = list(csv.DictReader(f))
     cols: dict[str, list] = {k: [] for k in (rows[0].keys() if rows else [])}
     for r in rows:
@@ -43,7 +51,7 @@ def plot_run(run_dir: str | Path) -> Path:
 
     run_dir = Path(run_dir)
     out = run_dir / "training.png"
-    c = _read(run_dir / "metrics.csv") if (run_dir / "metrics.csv").exists() else {}
+    c = _read(metrics_file(run_dir)) if (run_dir / "metrics.csv").exists() else {}
     if "agent_steps" not in c:  # a run of fewer than run.log_every updates logs no row
         fig = plt.figure(figsize=(6, 2))
         fig.text(0.5, 0.5, "no metrics logged: the run had fewer updates than run.log_every", ha="center")

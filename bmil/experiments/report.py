@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from bmil.experiments.paper import paper_value
-from bmil.experiments.plots import _read
+from bmil.experiments.plots import _read, metrics_file
 from bmil.utils.io import git_commit, read_json
 
 
@@ -181,7 +181,7 @@ def _finals(runs):
 def _metrics(run: dict) -> dict | None:
     """A run's metrics.csv columns (read once), or None when it has none or cannot be read (named on stderr)."""
     if "metrics" not in run:
-        path = Path(run["dir"]) / "metrics.csv"
+        path = metrics_file(run["dir"])
         run["metrics"] = None
         if path.exists():
             try:
