@@ -185,7 +185,11 @@ def sweep(specs: list[RunSpec], out: str | Path, backend: str = "local", workers
 def _sweep(specs, out: Path, backend: str, workers: int, address: str | None, cpus_per_run: float) -> list[dict]:
     for p in remove_stale_tmp(out):  # safe under the lock: no other writer in this folder
         print(f"sweep: removed {p}, left by a writer that was killed")
-    manifest = {"runs": [asdict(s) for s in specs], "backend": backend, "commit": git_commit()}
+    # several sweeps into one folder (e.g. the grid's methods in turn) add to one manifest
+    ours = {s.out for s in specs}
+    earlier = read_json(out / "sweep.json").get("runs", []) if (out / "sweep.json").exists() else []
+    manifest = {"runs": [r for r in earlier if r.get("out") not in ours] + [asdict(s) for s in specs],
+                "backend": backend, "commit": git_commit()}
     write_json(out / "sweep.json", manifest)  # atomic
     todo = [s for s in specs if s.status() != "done"]
     print(f"sweep: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run ({backend})")

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The reproduction of the paper's Tables 1 and 2: five methods on the six -P tasks, seeds 0-2,
+# 10M paper timesteps (7.5M agent steps) each, the default (paper) configuration. 90 runs.
+# Resumable: run it again and finished runs are skipped, the others resume from their checkpoints.
+#
+#   OUT=~/bmil-runs/paper-grid WORKERS=1 bash docs/results/paper-grid.sh
+#
+# Then the tables: bmil report $OUT --out docs/results --paper-tables
+set -euo pipefail
+OUT=${OUT:-$HOME/bmil-runs/paper-grid}
+WORKERS=${WORKERS:-1}
+TASKS=InvertedDoublePendulum-P,Hopper-P,HalfCheetah-P,Walker2d-P,Ant-P,Humanoid-P
+COMMON=(--tasks "$TASKS" --seeds 0-2 --timesteps 7500000 --set rollout.env_backend=auto --workers "$WORKERS")
+# the paper's central claim first, then the cheap feed-forward baselines, then GAIL-RR
+bmil sweep --algos bmil,gail-rf "${COMMON[@]}" --out "$OUT"
+bmil sweep --algos gail,gail-stack "${COMMON[@]}" --out "$OUT"
+bmil sweep --algos gail-rr "${COMMON[@]}" --out "$OUT"
