@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from bmil.envs import TASKS, parse_task
-from bmil.experiments.plots import smooth
+from bmil.experiments.plots import band, finite_series
 from bmil.experiments.report import _metrics, collect
 from bmil.utils.io import git_commit
 
@@ -142,28 +142,12 @@ def _figure(runs: list[dict], out: Path) -> Path:
     colors = dict(zip(ALGOS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for ax, (task, name) in zip(axes.flat, ROWS):
         for algo in ALGOS:
-            series = []
-            for r in runs:
-                if r["algo"] != algo or r["summary"] is None or str(parse_task(r["task"])[1]) != "P" \
-                        or parse_task(r["task"])[0].name != task:
-                    continue
-                c = _metrics(r)
-                if c is None or "paper_return" not in c:
-                    continue
-                x, y = np.asarray(c["agent_steps"]), np.asarray(c["paper_return"])
-                m = np.isfinite(y)
-                if m.sum() >= 2:
-                    series.append((x[m], y[m]))
-            if not series:
-                continue
-            for x, y in series:
-                ax.plot(x, y, color=colors[algo], alpha=0.12, lw=0.5)
-            hi = min(s[0][-1] for s in series)
-            grid = np.linspace(0, hi, 200)
-            ys = np.stack([np.interp(grid, x, smooth(y)) for x, y in series])
-            mu, sd = ys.mean(0), ys.std(0)
-            ax.plot(grid, mu, color=colors[algo], label=f"{algo} ({len(series)})")
-            ax.fill_between(grid, mu - sd, mu + sd, color=colors[algo], alpha=0.2)
+            series = [finite_series(_metrics(r), "paper_return") for r in runs
+                      if r["algo"] == algo and r["summary"] is not None and str(parse_task(r["task"])[1]) == "P"
+                      and parse_task(r["task"])[0].name == task]
+            series = [x for x in series if x is not None]
+            if series:
+                band(ax, series, algo, colors[algo])
         paper = TASKS[task].paper_results.get("P", {}).get("bmil")
         if paper is not None:
             ax.axhline(paper, color="k", ls=":", lw=0.8, label="paper BMIL")

@@ -41,6 +41,32 @@ def smooth(y, frac: float = 0.05):
     return np.where(den > 0, num / np.maximum(den, 1), np.nan)
 
 
+def finite_series(c: dict, key: str):
+    """(agent steps, values) of one metrics column where the values are finite, or None if < 2 points."""
+    import numpy as np
+
+    if c is None or key not in c:
+        return None
+    x, y = np.asarray(c["agent_steps"]), np.asarray(c[key])
+    m = np.isfinite(y)
+    return (x[m], y[m]) if m.sum() >= 2 else None
+
+
+def band(ax, series: list, label: str, color=None, points: int = 200) -> None:
+    """Several seeds' curves on one axis: each raw curve faint, the mean over seeds of the smoothed
+    curves as a line and one std as a band (over the steps all of them reached)."""
+    import numpy as np
+
+    for x, y in series:
+        line, = ax.plot(x, y, color=color, alpha=0.12, lw=0.5)
+        color = line.get_color()
+    grid = np.linspace(0, min(x[-1] for x, _ in series), points)
+    ys = np.stack([np.interp(grid, x, smooth(y)) for x, y in series])
+    mu, sd = ys.mean(0), ys.std(0)
+    ax.plot(grid, mu, color=color, label=f"{label} ({len(series)} seed{'s' if len(series) > 1 else ''})")
+    ax.fill_between(grid, mu - sd, mu + sd, color=color, alpha=0.2)
+
+
 def plot_run(run_dir: str | Path) -> Path:
     """Write training.png: returns, discriminator accuracy and every loss term vs agent steps."""
     import matplotlib

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from bmil.experiments.paper import paper_value
-from bmil.experiments.plots import _read, metrics_file
+from bmil.experiments.plots import _read, band, finite_series, metrics_file
 from bmil.utils.io import git_commit, read_json
 
 
@@ -269,23 +269,11 @@ def _curves(runs, tasks, algos, out: Path) -> Path:
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for algo in algos:
-            series = []
-            for r in runs:
-                c = _metrics(r) if r["task"] == task and r["algo"] == algo else None
-                if c is not None and "train_return" in c:
-                    x, y = np.asarray(c["agent_steps"]), np.asarray(c["train_return"])
-                    m = np.isfinite(y)
-                    if m.sum() >= 2:
-                        series.append((x[m], y[m]))
-            if not series:
-                continue
-            hi = min(s[0][-1] for s in series)
-            grid = np.linspace(0, hi, 100)
-            ys = np.stack([np.interp(grid, x, y) for x, y in series])
-            mu, sd = ys.mean(0), ys.std(0)
-            ax.plot(grid, mu, label=f"{algo} ({len(series)} seeds)")
-            ax.fill_between(grid, mu - sd, mu + sd, alpha=0.2)
-        ax.set(title=task, xlabel="agent steps", ylabel="episode return (training, stochastic)")
+            series = [finite_series(_metrics(r), "train_return") for r in runs if r["task"] == task and r["algo"] == algo]
+            series = [x for x in series if x is not None]
+            if series:
+                band(ax, series, algo)
+        ax.set(title=task, xlabel="agent steps", ylabel="training episodes' return (stochastic, smoothed)")
         ax.legend(fontsize=8)
     fig.tight_layout()
     path = out / "learning_curves.png"
