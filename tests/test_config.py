@@ -93,6 +93,11 @@ def test_flag_and_set_of_one_field(no_env, capsys, tmp_path, monkeypatch):
     assert train(tmp_path, "--paper-timesteps", "3000", "--set", "rollout.num_envs=4",
                  "--set", "rollout.num_expert_streams=2") == 0
     assert seen[-1][0].run.timesteps == 3000 * 4 // 6
+    # the seed: --set seed= alone is taken, and it must agree with --seed when both are given
+    assert train(tmp_path, "--set", "seed=7") == 0 and seen[-1][0].seed == 7
+    assert "flag for seed (3) disagree" in refused(capsys, tmp_path, "--seed", "3", "--set", "seed=7")
+    assert "give --seed (one run) or --seeds (a population), not both" in refused(
+        capsys, tmp_path, "--seed", "3", "--seeds", "0-1")
 
 
 @pytest.mark.parametrize("sets, message", [

@@ -17,7 +17,7 @@ from bmil.experiments.sweep import parse_seeds
 def _flag_fields(args, cfg) -> dict[str, object]:
     """The config fields the command's own flags set (field -> value), for the --set agreement check."""
     fields = {"run.eval_every": args.eval_every, "run.eval_episodes": args.eval_episodes, "run.device": args.device,
-              "run.threads": args.threads, "demos_path": args.demos}
+              "run.threads": args.threads, "demos_path": args.demos, "seed": args.seed}
     if args.no_progress:
         fields["run.progress"] = False
     if args.timesteps is not None and args.paper_timesteps is not None:
@@ -30,7 +30,9 @@ def _flag_fields(args, cfg) -> dict[str, object]:
 
 
 def cmd_train(args) -> None:
-    cfg = make_config(args.algo, args.task, args.seed)
+    if args.seeds is not None and args.seed is not None:
+        raise ValueError("give --seed (one run) or --seeds (a population), not both")
+    cfg = make_config(args.algo, args.task, args.seed or 0)
     override(cfg, args.set)  # converts and checks every value before anything starts
     flags = _flag_fields(args, cfg)
     given = TrainConfig.from_dict(cfg.to_dict())
@@ -85,7 +87,7 @@ def add_commands(sub) -> None:
     s = sub.add_parser("train", help="train an imitation agent (BMIL or a baseline preset)")
     s.add_argument("--algo", default="bmil", help="preset name (see `bmil algos`)")
     s.add_argument("--task", default="Hopper-P")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=None, help="default 0")
     s.add_argument("--seeds", default=None,
                    help="train these seeds (e.g. 0-4 or 0,2) as one population in this process; each writes "
                         "OUT/seed<k> (OUT: --out, default runs/ALGO/TASK)")
