@@ -274,7 +274,7 @@ def test_bmil_run_policy_records_the_full_observation(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
-@pytest.mark.parametrize("task", ["Pendulum-v1", "Swimmer-v5"])
+@pytest.mark.parametrize("task", ["Pendulum-v1", "Swimmer-v5", "tiny_env:TinyPoint-v0"])
 def test_minari_round_trip_of_tasks_outside_the_suite(task):
     from bmil.data.minari_io import export_minari, import_minari
 

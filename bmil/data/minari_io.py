@@ -14,7 +14,8 @@ from bmil.utils.io import git_commit
 
 
 def default_dataset_id(task: str) -> str:
-    return f"bmil/{parse_task(task)[0].name}/expert-v0"
+    # Minari ids allow letters, digits, '_', '-' and '/': a `module:EnvId`'s ':' becomes '-'
+    return f"bmil/{parse_task(task)[0].name.replace(':', '-')}/expert-v0"
 
 
 def export_minari(demos: Demonstrations, dataset_id: str | None = None):
@@ -33,12 +34,32 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None):
             rewards=demos.rewards[sa:sa + T].astype(np.float64), terminations=demos.terminations[sa:sa + T],
             truncations=demos.truncations[sa:sa + T], infos={}))
     ret = demos.metadata.get("expert_return")
-    return minari.create_dataset_from_buffers(
-        dataset_id=dataset_id, buffer=buffers, env=demos.metadata["env_id"], algorithm_name=demos.metadata.get("expert_algo"),
+    ds = minari.create_dataset_from_buffers(
+        dataset_id=dataset_id, buffer=buffers, **_minari_env(demos.metadata["env_id"]),
+        algorithm_name=demos.metadata.get("expert_algo"),
         author="bmil", code_permalink="bmil", ref_max_score=float(ret) if ret is not None else None,
         ref_min_score=0.0 if ret is not None else None,
         description=f"bmil expert demonstrations for {task} (full observation): "
                     + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
+    # The task's own name, `module:EnvId` included, which Minari's env_spec cannot carry.
+    ds.storage.update_metadata({"bmil_task": task})
+    return ds
+
+
+def _minari_env(env_id: str) -> dict:
+    """How Minari is told the environment: its registered spec where that serialises (a
+    `module:EnvId` is looked up after the import bmil already did, without the module part);
+    otherwise only the spaces, as Minari cannot store a spec whose entry point is a callable."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)  # imports a `module:` part, so the registry knows the id
+    try:
+        env.spec.to_json()
+        return {"env": env.spec}
+    except (ValueError, TypeError):
+        return {"env": None, "observation_space": env.observation_space, "action_space": env.action_space}
+    finally:
+        env.close()
 
 
 def import_minari(dataset_id: str, task: str | None = None, clip_actions: bool = False) -> Demonstrations:
@@ -46,7 +67,7 @@ def import_minari(dataset_id: str, task: str | None = None, clip_actions: bool =
     import minari
 
     ds = minari.load_dataset(dataset_id)
-    env_id = ds.spec.env_spec.id if ds.spec.env_spec is not None else None
+    env_id = ds.storage.metadata.get("bmil_task") or (ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
     if task is None:
         if env_id is None:
             raise DatasetError(f"Minari dataset {dataset_id} records no environment; pass the task explicitly")
