@@ -67,7 +67,8 @@ def test_tutorial_path(tmp_path, monkeypatch, capsys):
     out = bmil(capsys, "sweep", "--algos", "bmil,gail", "--tasks", TASK, "--seeds", 0, "--timesteps", 1200,
                "--demos", demos, "--out", runs, "--workers", 1, "--set", "run.final_eval_episodes=2")
     assert "2 ran, 0 skipped, 0 failed" in out
-    run = {a: runs / a / TASK / "seed0" for a in ("bmil", "gail")}
+    # folders name the task as it is, but for the ':' that Windows refuses in a path
+    run = {a: runs / a / "my_pkg.envs_MyPendulum-v0[-theta_dot]" / "seed0" for a in ("bmil", "gail")}
     for algo, d in run.items():
         cfg = read_json(d / "config.json")["config"]
         assert (cfg["algo"], cfg["task"], cfg["demos_path"]) == (algo, TASK, str(demos))

@@ -10,6 +10,7 @@ from bmil.algos.policy import BMILPolicy
 from bmil.algos.population import Population, population_outs
 from bmil.algos.presets import list_presets, make_config, override
 from bmil.algos.trainer import Trainer
+from bmil.envs import run_folder
 from bmil.experiments.plots import plot_run
 from bmil.experiments.sweep import parse_seeds
 
@@ -45,7 +46,7 @@ def cmd_train(args) -> None:
     cfg = validate(given)
     if args.seeds is not None:  # a population: one process, the seeds' learning steps batched
         seeds = parse_seeds(args.seeds)
-        base = args.out or f"runs/{cfg.algo}/{cfg.task}"
+        base = args.out or f"runs/{cfg.algo}/{run_folder(cfg.task)}"
         outs = population_outs(base, seeds)
         summaries = Population(cfg, seeds, outs).train(resume=args.resume, redo_final=args.redo_final)
         for out, summary in zip(outs, summaries):
@@ -54,7 +55,7 @@ def cmd_train(args) -> None:
         if not all(summaries):
             raise SystemExit(3 if any(summaries) else 0)
         return
-    out = args.out or f"runs/{cfg.algo}/{cfg.task}/seed{cfg.seed}"
+    out = args.out or f"runs/{cfg.algo}/{run_folder(cfg.task)}/seed{cfg.seed}"
     summary = Trainer(cfg, out).train(resume=args.resume, redo_final=args.redo_final)
     if summary:
         print(f"logs: {out}/metrics.csv, TensorBoard: tensorboard --logdir {out}/tb, summary: {out}/summary.json")

@@ -7,7 +7,8 @@ import gymnasium as gym
 
 from bmil.envs.make import make_env, make_partial
 from bmil.envs.tasks import (ENVPOOL_TASKS, PAPER_TASKS, TASKS, VIEWS, ObservationInfo, TaskSpec, View, check_task,
-                             env_id, observation_blocks, observation_info, parse_task, parse_view, task_mask)
+                             env_id, observation_blocks, observation_info, parse_task, parse_view, run_folder,
+                             task_mask)
 from bmil.envs.vector import BACKENDS, make_vector_env
 from bmil.envs.wrappers import PartialObservation
 
@@ -27,5 +28,5 @@ def register_all() -> None:
 
 
 __all__ = ["BACKENDS", "ENVPOOL_TASKS", "PAPER_TASKS", "TASKS", "VIEWS", "ObservationInfo", "TaskSpec", "View",
-           "PartialObservation", "check_task", "env_id", "make_env", "make_partial", "make_vector_env",
+           "PartialObservation", "check_task", "env_id", "make_env", "make_partial", "make_vector_env", "run_folder",
            "observation_blocks", "observation_info", "parse_task", "parse_view", "register_all", "task_mask"]

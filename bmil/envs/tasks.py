@@ -388,3 +388,10 @@ def env_id(name: str) -> str:
         return f"bmil/{spec.name}-{view}-v5"
     raise ValueError(f"task {name!r} has no Gymnasium id (its view is applied by a wrapper); "
                      f"make it with bmil.envs.make_env({name!r})")
+
+
+def run_folder(task: str) -> str:
+    """A task name as it appears in run folders (``ALGO/TASK/seedN``): the name itself, with the
+    characters Windows refuses in a path (``:`` of ``module:EnvId`` among them) written as ``_``.
+    Views' brackets and commas stay; a namespace's ``/`` nests a folder."""
+    return re.sub(r'[<>:"\\|?*]', "_", task)

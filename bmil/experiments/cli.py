@@ -62,13 +62,14 @@ def cmd_publish(args) -> None:
     from pathlib import Path
 
     from bmil.algos.policy import BMILPolicy
+    from bmil.envs import run_folder
     from bmil.utils.io import atomic_write, read_json
 
     run = Path(args.run)
     if not (run / "summary.json").exists():
         raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
     s = read_json(run / "summary.json")
-    dest = Path(args.results) / s["algo"] / s["task"] / f"seed{s['seed']}"
+    dest = Path(args.results) / s["algo"] / run_folder(s["task"]) / f"seed{s['seed']}"
     dest.mkdir(parents=True, exist_ok=True)
     for name in ("summary.json", "config.json", "probe.json"):
         if (run / name).exists():

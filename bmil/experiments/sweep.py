@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from bmil.algos.presets import PRESETS
-from bmil.envs import parse_task
+from bmil.envs import parse_task, run_folder
 from bmil.utils.io import git_commit, read_json, remove_stale_tmp, write_json
 from bmil.utils.lock import FolderLock
 
@@ -97,9 +97,9 @@ def plan(algos: list[str], tasks: list[str], seeds: list[int], timesteps: int, o
         parse_task(t)
     out = Path(out)
     if population:
-        return [RunSpec(a, t, seeds[0], timesteps, str(out / a / t), list(sets or []), eval_episodes, demos,
+        return [RunSpec(a, t, seeds[0], timesteps, str(out / a / run_folder(t)), list(sets or []), eval_episodes, demos,
                         seeds=list(seeds)) for t in tasks for a in algos]
-    return [RunSpec(a, t, s, timesteps, str(out / a / t / f"seed{s}"), list(sets or []), eval_episodes,
+    return [RunSpec(a, t, s, timesteps, str(out / a / run_folder(t) / f"seed{s}"), list(sets or []), eval_episodes,
                     demos) for t in tasks for a in algos for s in seeds]
 
 
