@@ -6,6 +6,7 @@ Prints, measured in this one run:
   limit  the same 24 environments stepped with random actions, no learning
   bmil   the full BMIL loop (all regularizers, replay, discriminator; evaluation off), after warm-up
   gail   feed-forward GAIL through the same trainer
+  also   any other presets given with --also (gail-rf, gail-rr, gail-stack, ...)
   peer   sb3-contrib RecurrentPPO on the same partially observed task (24 environments)
 and the peak resident memory of a BMIL run on Humanoid-P whose replay holds 1,000 full-length
 episodes. Tasks without shipped demonstrations use random-action demonstrations (same shapes,
@@ -161,6 +162,8 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="config overrides of the BMIL and GAIL runs, e.g. run.precision=bf16")
     p.add_argument("--no-gail", action="store_true")
+    p.add_argument("--also", default="", metavar="PRESETS",
+                   help="more presets through the same trainer, e.g. gail-rf,gail-rr,gail-stack")
     p.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--demos", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -186,6 +189,8 @@ def main() -> None:
     res["limit_steps_per_s"] = limit(a.task, a.num_envs, a.seconds, a.env_backend)
     res["bmil_steps_per_s"] = trainer_rate("bmil", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
     res["gail_steps_per_s"] = None if a.no_gail else trainer_rate("gail", a.task, a.seconds, demos, sets=sets)["steps_per_s"]
+    res["also_steps_per_s"] = {algo: trainer_rate(algo, a.task, a.seconds, demos, sets=sets)["steps_per_s"]
+                               for algo in filter(None, a.also.split(","))}
     res["peer_steps_per_s"] = None if a.no_peer else peer_rate(a.task, a.num_envs, a.seconds)
     res["peer"] = "sb3-contrib RecurrentPPO (MlpLstmPolicy, n_steps=32)"
     res["bmil_vs_limit"] = res["bmil_steps_per_s"] / res["limit_steps_per_s"]
@@ -207,6 +212,8 @@ def main() -> None:
         print(f"  BMIL (full loop)        {res['bmil_steps_per_s']:9.0f} steps/s  ({res['bmil_vs_limit']:.2f} of the limit)")
         if res["gail_steps_per_s"]:
             print(f"  GAIL (same trainer)     {res['gail_steps_per_s']:9.0f} steps/s  ({res['gail_vs_limit']:.2f} of the limit)")
+        for algo, rate in res["also_steps_per_s"].items():
+            print(f"  {algo + ' (same trainer)':23s} {rate:9.0f} steps/s  ({rate / res['limit_steps_per_s']:.2f} of the limit)")
         if res["peer_steps_per_s"]:
             print(f"  RecurrentPPO (sb3)      {res['peer_steps_per_s']:9.0f} steps/s")
         if "memory" in res:
