@@ -184,5 +184,11 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     np.testing.assert_array_equal(a1, a2)
     d = run_diagnostics(dest)
     assert d["agent_steps"] == 400 and d["final"] == json.loads((finished_run / "summary.json").read_text())["final_return_mean"]
+    assert d["steps_per_s_median"] > 0
+    (dest / "probe.json").write_text(json.dumps({"r2_overall": 0.25}))
+    assert run_diagnostics(dest)["probe_r2"] == 0.25
+    from bmil.experiments.diagnostics import main as diagnostics
+    assert diagnostics(["--markdown", f"x={tmp_path / 'results'}"]) == 2  # no seed<k> runs directly under it
+    assert "no run (metrics.csv) in" in capsys.readouterr().err
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err

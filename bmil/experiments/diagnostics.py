@@ -51,6 +51,10 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
         out["saturated_share_last_third"] = float(both[third].mean())
         after = steps >= min(2_500_000, total / 2)
         out["saturated_share_after_2.5M"] = float(both[after].mean()) if after.any() else None
+    if "steps_per_s" in c:  # as the run went: runs that shared the machine are slower
+        out["steps_per_s_median"] = float(np.nanmedian(np.asarray(c["steps_per_s"])))
+    if (run / "probe.json").exists():  # `bmil probe RUN`: how well the belief predicts the hidden sensors
+        out["probe_r2"] = read_json(run / "probe.json").get("r2_overall")
     if "paper_return" in c:
         pr = np.asarray(c["paper_return"])
         tail = steps >= total * 0.9
@@ -66,8 +70,8 @@ def markdown(groups: list[tuple[str, list[Path]]]) -> str:
     """One row per run, then each group's mean over its runs, of the figures a study compares."""
     head = ("| config | seed | steps | final (episodes) | deterministic | paper metric, last 1% | periodic evals, "
             "second half: mean [min, max], std | D acc agent / expert, last third | both >= 0.95, last third | "
-            "policy std |")
-    lines = [head, "|---" * 10 + "|"]
+            "policy std | steps/s (median) | probe R^2 |")
+    lines = [head, "|---" * 12 + "|"]
     means = []
     for label, runs in groups:
         ds = [run_diagnostics(r) for r in runs]
@@ -80,7 +84,8 @@ def markdown(groups: list[tuple[str, list[Path]]]) -> str:
                 f"{_fmt(d.get('late_eval_mean'))} [{_fmt(d.get('late_eval_min'))}, {_fmt(d.get('late_eval_max'))}], "
                 f"{_fmt(d.get('late_eval_std'))} | {_fmt(d.get('disc_acc_agent_last_third'), 2)} / "
                 f"{_fmt(d.get('disc_acc_expert_last_third'), 2)} | {_fmt(d.get('saturated_share_last_third'), 3)} | "
-                f"{_fmt(d.get('policy_std_last_third'), 2)} |")
+                f"{_fmt(d.get('policy_std_last_third'), 2)} | {_fmt(d.get('steps_per_s_median'))} | "
+                f"{_fmt(d.get('probe_r2'), 3)} |")
         done = [d for d in ds if "final" in d]
         if done:
             mean = lambda k: float(np.mean([d[k] for d in done if d.get(k) is not None])) if any(
@@ -88,12 +93,13 @@ def markdown(groups: list[tuple[str, list[Path]]]) -> str:
             sd = float(np.std([d["final"] for d in done], ddof=1)) if len(done) > 1 else None
             means.append(f"| {label} | {len(done)} | {_fmt(mean('final'))}" + (f" +- {_fmt(sd)}" if sd else "")
                          + f" | {_fmt(mean('deterministic'))} | {_fmt(mean('paper_metric_last1pct'))} | "
-                         f"{_fmt(mean('late_eval_std'))} | {_fmt(mean('saturated_share_last_third'), 3)} |")
+                         f"{_fmt(mean('late_eval_std'))} | {_fmt(mean('saturated_share_last_third'), 3)} | "
+                         f"{_fmt(mean('steps_per_s_median'))} | {_fmt(mean('probe_r2'), 3)} |")
     out = "\n".join(lines)
     if means:
         out += ("\n\nMeans over each config's finished runs (final: mean +- std over seeds):\n\n"
                 "| config | seeds | final | deterministic | paper metric, last 1% | std of late periodic evals | "
-                "both >= 0.95, last third |\n|---|---|---|---|---|---|---|\n" + "\n".join(means))
+                "both >= 0.95, last third | steps/s | probe R^2 |\n" + "|---" * 9 + "|\n" + "\n".join(means))
     return out + "\n"
 
 
@@ -104,13 +110,20 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--markdown", action="store_true", help="a study table: one row per run, then each label's means")
     a = p.parse_args(argv)
+    groups = []
     if a.markdown:
-        groups = []
         for item in a.runs:
             label, _, folder = item.rpartition("=")
             folder = Path(folder)
             runs = sorted(d for d in folder.glob("seed*") if metrics_file(d).exists()) or [folder]
             groups.append((label or folder.name, runs))
+    folders = [r for _, runs in groups for r in runs] if a.markdown else [Path(r) for r in a.runs]
+    missing = [str(r) for r in folders if not metrics_file(r).exists()]
+    if missing:
+        print(f"diagnostics: error: no run (metrics.csv) in {', '.join(missing)}; give run folders, or with "
+              f"--markdown LABEL=FOLDER where FOLDER holds seed<k> run folders", file=sys.stderr)
+        return 2
+    if a.markdown:
         print(markdown(groups), end="")
         return 0
     rows = [run_diagnostics(r) for r in a.runs]
