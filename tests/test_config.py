@@ -52,9 +52,17 @@ def refused(capsys, tmp_path, *args) -> str:
     # neither NaN nor infinity is a setting (json.loads reads both)
     ("loss.max_grad_norm=Infinity", "loss.max_grad_norm: inf is not allowed; it must be a number > 0"),
     ("model.log_std_init=NaN", "model.log_std_init: nan is not allowed; it must be a number"),
+    ("run.device=banana", "run.device: 'banana' is not allowed; it must be a torch device such as 'cpu', 'cuda'"),
 ])
 def test_bad_set_is_refused_before_any_environment(no_env, capsys, tmp_path, assignment, message):
     assert message in refused(capsys, tmp_path, "--set", assignment)
+
+
+def test_a_device_this_machine_lacks_is_refused_before_any_environment(no_env, capsys, tmp_path):
+    import torch
+
+    missing = f"cuda:{torch.cuda.device_count()}"  # one past the last CUDA device, on any machine
+    assert f"run.device: '{missing}' is not available here" in refused(capsys, tmp_path, "--device", missing)
 
 
 @pytest.mark.parametrize("value", ["0", "-5"])

@@ -17,6 +17,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
+import torch
+
 from bmil.nets.beliefs import BELIEFS
 
 
@@ -386,10 +388,29 @@ def validate(cfg: "TrainConfig") -> "TrainConfig":
         lo, hi = getattr(lc, name)
         if lo > hi:
             raise ConfigError(f"loss.{name}: {[lo, hi]!r} is not allowed; it must be [low, high] with low <= high")
+    try:  # the form only: whether this machine has the device is checked when a run starts
+        torch.device(cfg.run.device)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"run.device: {cfg.run.device!r} is not allowed; it must be a torch device such as "
+                          f"'cpu', 'cuda' or 'cuda:1'") from None
     if m.disc_recurrent and m.belief == "none":
         raise ConfigError("model.disc_recurrent=true gives D a belief module of the kind model.belief names; "
                           "it needs model.belief other than 'none'")
     return cfg
+
+
+def available_device(name: str) -> torch.device:
+    """``run.device`` as a torch device, refused with a clear error where this machine lacks it."""
+    device = torch.device(name)
+    ok = {"cpu": lambda: True, "cuda": torch.cuda.is_available,
+          "mps": lambda: torch.backends.mps.is_available()}.get(device.type, lambda: True)()
+    if device.type == "cuda" and ok and device.index is not None and device.index >= torch.cuda.device_count():
+        ok = False
+    if not ok:
+        raise ConfigError(f"run.device: {name!r} is not available here (torch {torch.__version__}, "
+                          f"{torch.cuda.device_count()} CUDA device(s)); use run.device='cpu' or a device this "
+                          f"machine has")
+    return device
 
 
 # What a field meant before it existed: a config saved without it ran with this behaviour.

@@ -29,7 +29,7 @@ import torch
 import bmil  # noqa: F401  (registers the tasks)
 from bmil.algos import checkpoint
 from bmil.algos.collector import AgentCollector
-from bmil.algos.config import TrainConfig, paper_timesteps, validate
+from bmil.algos.config import TrainConfig, available_device, paper_timesteps, validate
 from bmil.algos.evaluation import run_episodes
 from bmil.algos.logger import RunLogger
 from bmil.algos.normalizer import ObsNormalizer
@@ -57,7 +57,7 @@ class Trainer:
         r, m = cfg.rollout, cfg.model
         if cfg.run.threads:
             torch.set_num_threads(cfg.run.threads)
-        self.device = torch.device(cfg.run.device)
+        self.device = available_device(cfg.run.device)
         # seeding: python, numpy, torch and each environment
         random.seed(cfg.seed)
         np.random.seed(cfg.seed)
