@@ -210,7 +210,11 @@ class BMILPolicy:
 class ActingNetwork(nn.Module):
     """forward(obs, prev_action, *state_tensors, first) -> (action, *new_state_tensors): the
     deterministic policy (mean action clipped to the action space), normalisation included.
-    ``state_tensors`` are the leaves of the belief state in a fixed order (a GRU: h; an LSTM: h, c)."""
+    ``state_tensors`` are the leaves of the belief state in a fixed order (a GRU: h; an LSTM: h, c).
+    Feed back the returned action as ``prev_action``: that is what the belief read in training
+    with executed actions (``model.clip_actions=true``, the default). A run with
+    ``clip_actions=false`` read the unclipped mean, which this network does not return, so its
+    actions can differ from ``BMILPolicy.predict`` after a mean outside the action space."""
 
     def __init__(self, policy: BMILPolicy):
         super().__init__()
