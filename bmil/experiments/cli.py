@@ -116,6 +116,9 @@ def add_commands(sub) -> None:
     s.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     s.add_argument("--population", action="store_true",
                    help="train each (algo, task)'s seeds as one population (one process; `bmil train --seeds`)")
+    s.add_argument("--resume", action="store_true",
+                   help="what a sweep always does: finished runs are skipped, the others resume from their "
+                        "checkpoints (accepted as `bmil train --resume` is)")
     s.set_defaults(func=cmd_sweep)
     s = sub.add_parser("report", help="Markdown report with tables, learning curves and aggregates")
     s.add_argument("runs", nargs="+", help="run or sweep folders")

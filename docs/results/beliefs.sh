@@ -10,7 +10,7 @@ OUT=${OUT:-$HOME/bmil-runs/beliefs}
 WORKERS=${WORKERS:-1}
 for b in gru lstm transformer; do
   bmil sweep --algos bmil --tasks Hopper-P --seeds 0-1 --timesteps 2000000 --workers "$WORKERS" \
-    --set rollout.env_backend=envpool --set model.belief=$b --out "$OUT/$b"
+    --set rollout.env_backend=envpool --set model.belief=$b --out "$OUT/$b" --resume
 done
 # the probe: a ridge regression from the belief to the hidden velocities, on fresh episodes
 for run in "$OUT"/*/bmil/Hopper-P/seed*; do
