@@ -190,5 +190,9 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     from bmil.experiments.diagnostics import main as diagnostics
     assert diagnostics(["--markdown", f"x={tmp_path / 'results'}"]) == 2  # no seed<k> runs directly under it
     assert "no run (metrics.csv) in" in capsys.readouterr().err
+    png = tmp_path / "study.png"
+    assert diagnostics(["--markdown", f"x={dest.parent}", "--plot", str(png)]) == 0
+    table = capsys.readouterr().out
+    assert table.count("| x | 0 | 0.00M |") == 1 and png.stat().st_size > 10_000
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bmil.experiments.plots import _read, metrics_file
+from bmil.experiments.plots import _read, band, finite_series, metrics_file
 from bmil.utils.io import read_json
 
 SATURATED = 0.95  # both D accuracies at or above this: D separates agent from expert (nearly) always
@@ -103,12 +103,44 @@ def markdown(groups: list[tuple[str, list[Path]]]) -> str:
     return out + "\n"
 
 
+FIGURE_PANELS = (("paper_return", "training return (the paper's metric)"),
+                 ("eval_return_stochastic", "periodic evaluation (10 episodes)"),
+                 ("disc_acc_agent", "D accuracy on agent data"), ("disc_acc_expert", "D accuracy on expert data"))
+
+
+def study_figure(groups: list[tuple[str, list[Path]]], path: str | Path) -> Path:
+    """One panel per figure of FIGURE_PANELS against agent steps, one band (seeds' raw curves faint,
+    the mean of the smoothed curves, one std) per label."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(FIGURE_PANELS), figsize=(4.2 * len(FIGURE_PANELS), 3.4))
+    logs = [(label, [_read(metrics_file(r)) for r in runs]) for label, runs in groups]
+    for ax, (key, title) in zip(axes, FIGURE_PANELS):
+        for i, (label, cs) in enumerate(logs):
+            series = [sr for sr in (finite_series(c, key) for c in cs) if sr is not None]
+            if series:
+                band(ax, series, label, color=f"C{i}")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("agent steps")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="run folders, or LABEL=FOLDER with FOLDER holding seed<k> run folders "
                                            "(with --markdown)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--markdown", action="store_true", help="a study table: one row per run, then each label's means")
+    p.add_argument("--plot", default=None, metavar="PNG",
+                   help="with --markdown: also a figure of the labels' curves (mean and std over seeds)")
     a = p.parse_args(argv)
     groups = []
     if a.markdown:
@@ -125,6 +157,8 @@ def main(argv=None) -> int:
         return 2
     if a.markdown:
         print(markdown(groups), end="")
+        if a.plot:
+            study_figure(groups, a.plot)
         return 0
     rows = [run_diagnostics(r) for r in a.runs]
     print(json.dumps(rows, indent=2 if not a.json else None))
