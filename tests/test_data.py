@@ -147,6 +147,19 @@ def test_cli_demos_info_json():
     assert info["return_mean"] >= 950
 
 
+def test_info_counts_actions_at_the_bound():
+    """The share of action components at the action space's bound, where an agent's clipped noise
+    piles up: counted exactly, whatever the expert's own share is."""
+    import dataclasses
+
+    d = load_file(shipped_path(TASK))
+    low, high = gym.make("InvertedPendulum-v5").action_space.low, gym.make("InvertedPendulum-v5").action_space.high
+    own = np.mean((d.actions <= low) | (d.actions >= high))
+    assert d.info()["actions_at_bound"] == pytest.approx(own)
+    pushed = dataclasses.replace(d, actions=np.where(np.arange(len(d.actions))[:, None] % 4 == 0, high, d.actions * 0))
+    assert pushed.info()["actions_at_bound"] == pytest.approx(np.ceil(len(d.actions) / 4) / len(d.actions))
+
+
 def test_cli_unknown_task_is_a_clear_error():
     r = subprocess.run([sys.executable, "-m", "bmil.cli", "demos", "info", "Hoper-P"], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown task 'Hoper-P'" in r.stderr and "Hopper-P" in r.stderr

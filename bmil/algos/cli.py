@@ -72,7 +72,8 @@ def cmd_eval(args) -> None:
     if args.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{cfg.algo} on {cfg.task}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} episodes")
+        print(f"{cfg.algo} on {cfg.task}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} "
+              f"episodes; {100 * res['actions_at_bound']:.1f}% of action components at the action space's bound")
 
 
 def cmd_algos(args) -> None:

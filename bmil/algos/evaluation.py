@@ -12,7 +12,9 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
                  record=None, max_steps: int | None = None, make_kwargs: dict | None = None) -> dict:
     """Run ``episodes`` episodes side by side, episode i reset with seed + i and the policy's
     action noise seeded with ``seed``; ``record(i, features, info, env)`` sees every step
-    (``features``: what the policy read, b_t or the feed-forward input)."""
+    (``features``: what the policy read, b_t or the feed-forward input). ``actions_at_bound``: the
+    share of action components at the action space's bound, where clipping put them; an expert
+    whose actions never sit there lets a discriminator tell the two apart by it."""
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     envs = [make_env(task, **(make_kwargs or {})) for _ in range(episodes)]
@@ -25,6 +27,8 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
     policy.seed(seed)
     state, start = policy.initial_state(episodes), np.ones(episodes, np.float32)
     rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
+    space = envs[0].action_space
+    at_bound = 0  # action components the policy sent exactly to a bound (its noise clipped there)
     active = np.ones(episodes, bool)
     while active.any():
         acts, state, feats = policy.step(obs, state, start, deterministic)
@@ -32,6 +36,7 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
         for i in np.flatnonzero(active):
             if record is not None:
                 record(i, feats[i], infos[i], envs[i])
+            at_bound += int(np.count_nonzero((acts[i] <= space.low) | (acts[i] >= space.high)))
             o, r, term, trunc, infos[i] = envs[i].step(acts[i])
             obs[i] = o
             rets[i] += r
@@ -42,4 +47,5 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
         e.close()
     return {"return_mean": float(rets.mean()), "return_std": float(rets.std()), "episodes": episodes,
             "length_mean": float(lens.mean()), "returns": rets.tolist(), "seed": seed,
-            "deterministic": deterministic}
+            "deterministic": deterministic,
+            "actions_at_bound": at_bound / max(1, int(lens.sum()) * int(np.prod(space.shape)))}

@@ -193,11 +193,15 @@ class Demonstrations:
         task = task or self.metadata["task"]
         spec, view = parse_task(task)
         mask = task_mask(f"{spec.name}-P" if view is None and spec.suite else task)
+        space = task_space(task)
+        # where the agent's clipped actions pile up; an expert that never goes there gives D a cue
+        at_bound = np.mean((self.actions <= space["act_low"]) | (self.actions >= space["act_high"]))
         return {
             "task": task, "episodes": self.num_episodes, "steps": self.num_steps,
             "return_mean": float(self.episode_returns.mean()), "return_std": float(self.episode_returns.std()),
             "obs_dim": int(len(mask)) if mask is not None else self.full_obs_dim,
             "full_obs_dim": self.full_obs_dim, "act_dim": int(self.actions.shape[1]),
+            "actions_at_bound": float(at_bound),
             "expert_return": self.metadata.get("expert_return"), "format_version": self.metadata.get("format_version"),
             "storage": self.metadata.get("storage", "full"), "sha256": self.content_hash(),
             "commit": self.metadata.get("commit"),
