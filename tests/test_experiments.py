@@ -152,6 +152,26 @@ def test_runs_on_another_dataset_are_not_pooled(tmp_path):
     assert sorted(r["algo"] for r in runs) == ["bmil", "bmil", "bmil [Hopper-stochastic]"]
 
 
+def test_runs_with_other_settings_are_not_pooled(tmp_path):
+    """Runs of one algorithm on one task with other settings than the preset's get a column per
+    configuration and a line saying what differs; where it ran (EnvPool, threads) does not count."""
+    from bmil.algos.presets import make_config
+    from bmil.experiments.report import _configs, collect
+
+    for name, sets in (("default", {}), ("envpool", {"rollout": {"env_backend": "envpool"}, "run": {"threads": 2}}),
+                       ("sliding", {"rollout": {"tbptt": "sliding"}}), ("sliding2", {"rollout": {"tbptt": "sliding"}})):
+        c = make_config("bmil", "Hopper-P", seed=len(name)).to_dict()
+        for sec, fields in sets.items():
+            c[sec].update(fields)
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps({"config": c}))
+    runs, _ = collect([tmp_path])
+    labels = sorted(r["algo"] for r in runs)
+    assert labels[:2] == ["bmil", "bmil"] and labels[2] == labels[3] and labels[2].startswith("bmil [config ")
+    table = "\n".join(_configs(runs))
+    assert '`rollout.tbptt="sliding"` ("sawtooth")' in table and "env_backend" not in table
+
+
 def test_runs_of_different_budgets_are_not_pooled(tmp_path):
     from bmil.experiments.report import collect
 

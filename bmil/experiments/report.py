@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import sys
 from collections import defaultdict
@@ -10,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bmil.algos.config import ConfigError, TrainConfig
+from bmil.algos.presets import make_config
 from bmil.experiments.paper import paper_value
 from bmil.experiments.plots import _read, band, finite_series, metrics_file
 from bmil.utils.io import git_commit, read_json
@@ -69,7 +72,8 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             # runs on another dataset than the task's own are a different experiment: never pool them
             algo = c["algo"] if _own_dataset(c) else f"{c['algo']} [{Path(c['demos_path']).stem}]"
             run = {"dir": d, "algo": algo, "task": c["task"], "seed": c["seed"], "summary": None, "probe": None,
-                   "budget": (c.get("run") or {}).get("timesteps"), "demos_sha256": top.get("demos_sha256")}
+                   "budget": (c.get("run") or {}).get("timesteps"), "demos_sha256": top.get("demos_sha256"),
+                   "settings": _training_settings(c)}
             if (d / "summary.json").exists():
                 run["summary"] = _read_or_skip(d / "summary.json", "run summary", SUMMARY_KEYS)
                 if run["summary"] is None:
@@ -97,6 +101,7 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
     for root in empty:  # beside folders that have runs
         _warn(f"no runs under {root} (no config.json found)")
     _split_datasets(runs)
+    _split_configs(runs)
     _split_budgets(runs)
     missing = sorted(set(missing))
     for r in runs:
@@ -140,6 +145,79 @@ def _datasets(runs: list[dict]) -> list[str]:
                          f"runs are reported in separate columns, one per dataset (`[data <hash>]`); a dataset "
                          f"regenerated on another machine differs from the shipped one.")
     return lines + ([""] + notes if notes else []) + [""]
+
+
+# Fields that say where a run ran or how it was measured, not how it trained: a run.* field other
+# than the precision, the simulator's implementation, and what identifies the run (the budget is
+# compared on its own, the dataset by its hash).
+_NOT_TRAINING = {"seed", "algo", "task", "demos_path", "rollout.env_backend"}
+
+
+def _flat_settings(cfg: dict) -> dict:
+    flat = {}
+    for k, v in cfg.items():
+        for f, x in (v.items() if isinstance(v, dict) else [(None, v)]):
+            name = k if f is None else f"{k}.{f}"
+            if name not in _NOT_TRAINING and not (k == "run" and f != "precision"):
+                flat[name] = x
+    return flat
+
+
+def _training_settings(config: dict) -> dict | None:
+    """The settings a run trained with (section.field -> value; a config from before a field existed
+    gets the value it ran with), or None where this version cannot read the config."""
+    try:
+        return _flat_settings(TrainConfig.from_dict(config).to_dict())
+    except (ConfigError, TypeError, ValueError, KeyError):
+        return None
+
+
+def _preset_settings(algo: str, task: str) -> dict | None:
+    try:
+        return _flat_settings(make_config(algo, task).to_dict())
+    except (ConfigError, ValueError, ImportError):  # a preset or task this version does not know
+        return None
+
+
+def _diff(settings: dict, ref: dict) -> dict:
+    return {k: (v, ref.get(k)) for k, v in sorted(settings.items()) if ref.get(k) != v}
+
+
+def _split_configs(runs: list[dict]) -> None:
+    """Never pool runs of one algorithm on one task trained with different settings (``--set``, or
+    defaults of another version): runs with the preset's defaults keep the name, others get a
+    column per configuration, ``bmil [config 1a2b3c4d]``, and the report lists what differs."""
+    cells = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        r["config_diff"] = None
+        if r["settings"] is not None:
+            cells[(r["task"], r["algo"])][json.dumps(r["settings"], sort_keys=True, default=str)].append(r)
+    for (task, algo), by in cells.items():
+        base = algo.split(" [")[0]
+        ref = _preset_settings(base, task)
+        for key, rs in by.items():
+            diff = _diff(rs[0]["settings"], ref) if ref is not None else {}
+            for r in rs:
+                r["config_diff"] = diff
+                if diff and len(by) > 1:
+                    r["algo"] = f"{algo} [config {hashlib.sha256(key.encode()).hexdigest()[:8]}]"
+
+
+def _configs(runs: list[dict]) -> list[str]:
+    """The settings of each column that did not train with its preset's defaults."""
+    seen = {}
+    for r in runs:
+        if r.get("config_diff"):
+            seen.setdefault((r["task"], r["algo"]), (r["config_diff"], []))[1].append(r["seed"])
+    if not seen:
+        return []
+    lines = ["## Configurations", "", "Columns whose runs trained with other settings than their preset's defaults "
+             "(`bmil algos`; a config saved before a field existed counts with the value it ran with):", "",
+             "| task | algo | seeds | settings (the preset's default in brackets) |", "|---|---|---|---|"]
+    for (task, algo), (diff, seeds) in sorted(seen.items()):
+        text = ", ".join(f"`{k}={json.dumps(v)}` ({json.dumps(d)})" for k, (v, d) in diff.items())
+        lines.append(f"| {task} | {algo} | {', '.join(map(str, sorted(seeds)))} | {text} |")
+    return lines + [""]
 
 
 def _steps(n: int) -> str:
@@ -340,6 +418,7 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
     if missing:
         lines += ["## Missing or unfinished runs", ""] + [f"- {m}" for m in missing] + [""]
     lines += _datasets(runs)
+    lines += _configs(runs)
     lines += ["## Final returns", "",
               "Mean +- std over seeds of each run's final evaluation (stochastic policy, true task return); "
               "in brackets the paper's number (10M paper timesteps = 7.5M agent steps; 5 seeds). "
