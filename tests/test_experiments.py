@@ -214,5 +214,8 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     assert diagnostics(["--markdown", f"x={dest.parent}", "--plot", str(png)]) == 0
     table = capsys.readouterr().out
     assert table.count("| x | 0 | 0.00M |") == 1 and png.stat().st_size > 10_000
+    from bmil.experiments.diagnostics import windows
+    w = windows(dest, 200)  # 400 steps: two windows, each its own rows' means
+    assert [(x["from"], x["to"]) for x in w] == [(0, 200), (200, 400)] and 0 <= w[0]["saturated_share"] <= 1
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err

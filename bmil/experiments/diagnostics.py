@@ -62,6 +62,27 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     return out
 
 
+def windows(run: str | Path, width: int, start: int = 0, end: int | None = None) -> list[dict]:
+    """Per window of ``width`` agent steps: the means of the training return (the paper's metric), D's
+    accuracies and reward, the policy's std and the learning rate, and the share of logged updates
+    with D saturated; where a run's swings come from shows here."""
+    c = _read(metrics_file(run))
+    steps = np.asarray(c["agent_steps"], float)
+    end = steps[-1] if end is None else end
+    col = lambda k: np.asarray(c[k], float) if k in c else np.full(len(steps), np.nan)
+    out = []
+    for lo in np.arange(start, end, width):
+        m = (steps >= lo) & ((steps < lo + width) | ((lo + width >= end) & (steps <= end)))  # the last one closed
+        if not m.any():
+            continue
+        ag, ex = col("disc_acc_agent")[m], col("disc_acc_expert")[m]
+        row = {"from": int(lo), "to": int(lo + width), "saturated_share": float(((ag >= SATURATED) & (ex >= SATURATED)).mean())}
+        for k in ("paper_return", "disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std", "lr"):
+            row[k] = float(np.nanmean(col(k)[m])) if np.isfinite(col(k)[m]).any() else None
+        out.append(row)
+    return out
+
+
 def _fmt(v, nd=0):
     return "-" if v is None else f"{v:.{nd}f}"
 
@@ -139,6 +160,10 @@ def main(argv=None) -> int:
                                            "(with --markdown)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--markdown", action="store_true", help="a study table: one row per run, then each label's means")
+    p.add_argument("--windows", type=float, default=None, metavar="STEPS",
+                   help="per window of this many agent steps: training return, D, reward, policy std, lr")
+    p.add_argument("--from", dest="start", type=float, default=0, help="with --windows: the first step")
+    p.add_argument("--to", dest="end", type=float, default=None, help="with --windows: the last step")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="with --markdown: also a figure of the labels' curves (mean and std over seeds)")
     a = p.parse_args(argv)
@@ -159,6 +184,16 @@ def main(argv=None) -> int:
         print(markdown(groups), end="")
         if a.plot:
             study_figure(groups, a.plot)
+        return 0
+    if a.windows:
+        for r in a.runs:
+            print(f"{r}\n| agent steps | training return | D acc agent / expert | both >= {SATURATED} | "
+                  f"D reward | policy std | lr |\n|---|---|---|---|---|---|---|")
+            for w in windows(r, int(a.windows), int(a.start), None if a.end is None else int(a.end)):
+                print(f"| {w['from'] / 1e6:.2f}-{w['to'] / 1e6:.2f}M | {_fmt(w['paper_return'])} | "
+                      f"{_fmt(w['disc_acc_agent'], 2)} / {_fmt(w['disc_acc_expert'], 2)} | {_fmt(w['saturated_share'], 2)} | "
+                      f"{_fmt(w['gail_reward'], 2)} | {_fmt(w['policy_std'], 2)} | "
+                      f"{'-' if w['lr'] is None else format(w['lr'], '.1e')} |")
         return 0
     rows = [run_diagnostics(r) for r in a.runs]
     print(json.dumps(rows, indent=2 if not a.json else None))
