@@ -78,7 +78,9 @@ def test_report_from_small_runs(swept, tmp_path):
     assert "| InvertedPendulum-P | " in text and "[2 seeds, 400 steps]" in text
     assert "gail-rf / InvertedPendulum-P / seed 3" in text
     assert "IQM" in text and "Belief probes" in text
-    d_rows = [l for l in text.splitlines() if l.startswith(f"| {TASK} | gail | ") and l.count("|") == 8]
+    # the small runs are not the presets' configuration: their columns say so, and what differs
+    assert "## Configurations" in text and '`rollout.num_envs=4` (24)' in text
+    d_rows = [l for l in text.splitlines() if l.startswith(f"| {TASK} | gail [config ") and l.count("|") == 8]
     assert len(d_rows) == 1  # the discriminator table
     acc_agent, acc_expert = (float(v) for v in d_rows[0].split(" | ")[3:5])
     assert 0.0 <= acc_agent <= 1.0 and 0.0 <= acc_expert <= 1.0
@@ -173,14 +175,14 @@ def test_runs_with_other_settings_are_not_pooled(tmp_path):
 
 
 def test_runs_of_different_budgets_are_not_pooled(tmp_path):
+    from bmil.algos.presets import make_config
     from bmil.experiments.report import collect
 
     for name, algo, budget in (("a", "bmil", 7_500_000), ("b", "bmil", 2_000_000), ("c", "bmil", 2_000_000),
                                ("d", "gail", 1_000_000)):
         (tmp_path / name).mkdir()
-        (tmp_path / name / "config.json").write_text(json.dumps(
-            {"config": {"algo": algo, "task": "Hopper-P", "seed": 0, "demos_path": None,
-                        "run": {"timesteps": budget}}}))
+        c = make_config(algo, "Hopper-P", 0, timesteps=budget).to_dict()
+        (tmp_path / name / "config.json").write_text(json.dumps({"config": c}))
     runs, _ = collect([tmp_path])
     # the longest runs keep the name; the shorter bmil runs are one column of their own
     assert sorted(r["algo"] for r in runs) == ["bmil", "bmil @2M", "bmil @2M", "gail"]

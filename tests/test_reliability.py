@@ -15,6 +15,7 @@ import sys
 import numpy as np
 import pytest
 
+from bmil.algos.presets import make_config
 from bmil.cli import main
 from bmil.experiments.report import write_report
 from bmil.data.dataset import (DatasetError, Demonstrations, check_against_task, load_demos, load_file, shipped_path,
@@ -260,8 +261,7 @@ def test_stale_temporary_files_of_a_killed_writer_are_removed(tmp_path):
 def _run(root, name, seed=0, sha=None, algo="bmil", task="Hopper-P", final=1000.0):
     d = root / name
     d.mkdir(parents=True)
-    top = {"config": {"algo": algo, "task": task, "seed": seed, "demos_path": None, "run": {"timesteps": 1000}},
-           "commit": "abc"}
+    top = {"config": make_config(algo, task, seed, timesteps=1000).to_dict(), "commit": "abc"}
     if sha:
         top["demos_sha256"] = sha
     (d / "config.json").write_text(json.dumps(top))

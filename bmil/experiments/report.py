@@ -184,22 +184,24 @@ def _diff(settings: dict, ref: dict) -> dict:
 
 
 def _split_configs(runs: list[dict]) -> None:
-    """Never pool runs of one algorithm on one task trained with different settings (``--set``, or
-    defaults of another version): runs with the preset's defaults keep the name, others get a
-    column per configuration, ``bmil [config 1a2b3c4d]``, and the report lists what differs."""
+    """Never present runs trained with other settings than their preset's defaults (``--set``, or the
+    defaults of another version) as the preset: runs with its defaults keep the name, the others get a
+    column per configuration, ``bmil [config 1a2b3c4d]``, and the report lists what differs. The
+    paper's tables read only the plain names."""
     cells = defaultdict(lambda: defaultdict(list))
     for r in runs:
         r["config_diff"] = None
         if r["settings"] is not None:
             cells[(r["task"], r["algo"])][json.dumps(r["settings"], sort_keys=True, default=str)].append(r)
     for (task, algo), by in cells.items():
-        base = algo.split(" [")[0]
-        ref = _preset_settings(base, task)
+        ref = _preset_settings(algo.split(" [")[0], task)
+        if ref is None:  # a preset or task unknown here: the cell's most common configuration keeps the name
+            ref = max(by.values(), key=len)[0]["settings"]
         for key, rs in by.items():
-            diff = _diff(rs[0]["settings"], ref) if ref is not None else {}
+            diff = _diff(rs[0]["settings"], ref)
             for r in rs:
                 r["config_diff"] = diff
-                if diff and len(by) > 1:
+                if diff:
                     r["algo"] = f"{algo} [config {hashlib.sha256(key.encode()).hexdigest()[:8]}]"
 
 
