@@ -5,7 +5,10 @@
 #
 #   OUT=~/bmil-runs/paper-grid WORKERS=1 bash docs/results/paper-grid.sh
 #
-# Then the tables: bmil report $OUT --out docs/results --paper-tables
+# Publish each finished run (compact: summary, config, gzipped metrics, acting networks):
+#   for d in $OUT/*/*/seed*; do [ -f $d/summary.json ] && bmil publish $d --results results/paper-grid; done
+# Then the tables, from what is committed:
+#   bmil report results/paper-grid --out docs/results --paper-tables
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/paper-grid}
 WORKERS=${WORKERS:-1}
