@@ -14,7 +14,9 @@ OUT=${OUT:-$HOME/bmil-runs/paper-grid}
 WORKERS=${WORKERS:-1}
 TASKS=InvertedDoublePendulum-P,Hopper-P,HalfCheetah-P,Walker2d-P,Ant-P,Humanoid-P
 COMMON=(--tasks "$TASKS" --seeds 0-2 --timesteps 7500000 --set rollout.env_backend=auto --workers "$WORKERS")
-# the paper's central claim first, then the cheap feed-forward baselines, then GAIL-RR
-bmil sweep --algos bmil,gail-rf "${COMMON[@]}" --out "$OUT" --resume
+# the paper's central claim first (BMIL, then GAIL-RF: docs/results/fidelity.md asks whether GAIL-RF
+# keeps the 2018 defaults), then the cheap feed-forward baselines, then GAIL-RR
+bmil sweep --algos bmil "${COMMON[@]}" --out "$OUT" --resume
+bmil sweep --algos gail-rf "${COMMON[@]}" --out "$OUT" --resume
 bmil sweep --algos gail,gail-stack "${COMMON[@]}" --out "$OUT" --resume
 bmil sweep --algos gail-rr "${COMMON[@]}" --out "$OUT" --resume
