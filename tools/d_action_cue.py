@@ -7,8 +7,9 @@ the bound; a tanh-squashed expert's never get there (Hopper's: max |a| 0.9986). 
 finished run (its model.pt holds D), on the run's own task:
   expert     D's P(expert) on the demonstrations, the belief fed the expert's actions
   agent      on stochastic agent episodes, as executed
-  inside     the same agent steps with every component pulled inside by 0.2% of the bound
-             (where the expert's actions end), belief and observation unchanged
+  inside     the same agent steps with every component clipped to 0.998 x the bounds (where a
+             squashed expert's actions end; meant for bounds symmetric about 0, as MuJoCo's),
+             belief and observation unchanged
 and the agent's share of components at the bound. If "inside" is much closer to "expert" than
 "agent" is, D reads the bound.
 """
@@ -37,8 +38,8 @@ def _d_prob(model, b, on, a) -> np.ndarray:
 def load(run: str) -> tuple[BMILPolicy, str]:
     """A finished run's policy, or a running one's from its checkpoint.pt (D as it is now)."""
     path = Path(run)
-    ckpt = path / "checkpoint.pt" if path.is_dir() else path
-    if path.is_dir() and (path / "model.pt").exists() or ckpt.name != "checkpoint.pt":
+    ckpt = path / "checkpoint.pt" if path.is_dir() and not (path / "model.pt").exists() else path
+    if ckpt.name != "checkpoint.pt":  # a finished run folder or a model.pt file
         return BMILPolicy.load(run), "model.pt"
     s = torch.load(ckpt, map_location="cpu", weights_only=False)
     cfg = TrainConfig.from_dict(s["config"])
