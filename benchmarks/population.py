@@ -6,7 +6,10 @@ Both sides warm up until every seed's replay streams are live (so every loss run
 for ``--seconds`` each (the single-seed side: each seed for --seconds / N, one after another).
 Prints {"single_steps_per_s", "population_steps_per_s", "ratio", ...}: aggregate agent
 environment steps per second over all seeds. ``--profile`` adds where the population's time
-goes (cProfile, by phase).
+goes (cProfile, by phase). ``--no-single`` measures the population alone (seeds x agent steps/s),
+for many seeds on a GPU:
+
+    python benchmarks/population.py --task Hopper-P --seeds 50 --seconds 20 --device cuda --no-single --json
 """
 
 from __future__ import annotations
@@ -94,17 +97,18 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--no-single", action="store_true", help="skip the seeds one after another (no ratio)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     sets = [f"run.threads={a.threads}", f"run.device={a.device}", *a.set]
     with tempfile.TemporaryDirectory() as d:
         root = Path(d)
-        single = single_rate(a.task, a.seeds, a.seconds, sets, root)
+        single = None if a.no_single else single_rate(a.task, a.seeds, a.seconds, sets, root)
         pop, phases = population_rate(a.task, a.seeds, a.seconds, sets, root, a.profile)
     res = {"task": a.task, "seeds": a.seeds, "seconds": a.seconds, "threads": a.threads, "device": a.device,
-           "sets": a.set, "single_steps_per_s": round(single, 1), "population_steps_per_s": round(pop, 1),
-           "ratio": round(pop / single, 3)}
+           "sets": a.set, "single_steps_per_s": single and round(single, 1), "population_steps_per_s": round(pop, 1),
+           "ratio": single and round(pop / single, 3)}
     if phases:
         res["population_profile_share_of_wall"] = phases
     print(json.dumps(res) if a.json else json.dumps(res, indent=2))

@@ -43,6 +43,33 @@ def test_each_seed_of_a_population_matches_its_single_seed_run(tmp_path, algo, s
     assert _rel(first[0], first[1]) > 1e-3  # the seeds differ
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_a_population_on_cuda_matches_the_cpu_population_and_resumes(tmp_path, device="cuda"):
+    """--device cuda with --seeds: each seed's first updates as on the CPU (its noise comes from a CPU
+    generator; GPU kernels round differently), and the population resumes from its checkpoints there."""
+    seeds = [0, 1]
+    rows = {}
+    for dev in ("cpu", device):
+        pop = Population(small("bmil", 0, f"run.device={dev}"), seeds, population_outs(tmp_path / dev, seeds))
+        pop._restack()
+        rows[dev] = [pop.update() for _ in range(3)]
+    for it_cpu, it_dev in zip(rows["cpu"], rows[device]):
+        for a, b in zip(it_cpu, it_dev):
+            for k in ("disc_loss", "policy_loss", "value_loss"):
+                assert abs(a[k] - b[k]) <= 1e-3 * (abs(a[k]) + 1e-3), k
+    for m in pop.members:  # stopped after 3 updates
+        m.out.mkdir(parents=True)
+        m.save_checkpoint()
+    outs = [m.out for m in pop.members]
+    again = Population(small("bmil", 0, f"run.device={device}"), seeds, outs)
+    summaries = again.train(resume=True)
+    assert [s["agent_steps"] for s in summaries] == [240, 240]
+    assert all(np.isfinite(s["final_return_mean"]) for s in summaries)
+    assert all(p.device.type == device for p in again.params.values())
+    for out in outs:  # resumed at update 4, not started again
+        assert (out / "metrics.csv").read_text().splitlines()[1].startswith("4,")
+
+
 def test_per_seed_clip_is_clip_grad_norm_of_each_seed():
     torch.manual_seed(0)
     grads = [torch.randn(3, 4, 5) * torch.tensor([0.01, 1.0, 10.0])[:, None, None], torch.randn(3, 7)]
