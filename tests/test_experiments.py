@@ -1,11 +1,14 @@
 """Sweeps (local and Ray), reports, probes and videos on small real runs."""
 
+import csv
+import gzip
 import json
 import os
 
 import numpy as np
 import pytest
 
+from bmil.experiments.plots import metrics_file
 from bmil.experiments.probe import hidden_sensors, probe_run, ridge_r2
 from bmil.experiments.report import write_report
 from bmil.experiments.sweep import parse_seeds, plan, sweep
@@ -219,5 +222,11 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     from bmil.experiments.diagnostics import windows
     w = windows(dest, 200)  # 400 steps: two windows, each its own rows' means
     assert [(x["from"], x["to"]) for x in w] == [(0, 200), (200, 400)] and 0 <= w[0]["saturated_share"] <= 1
+    path = metrics_file(dest)
+    with (gzip.open(path, "rt") if path.suffix == ".gz" else path.open()) as f:
+        rows = [r for r in csv.DictReader(f) if 200 <= int(r["agent_steps"]) <= 400]
+    ended = int(rows[-1]["episodes"]) - int(rows[0]["episodes"])  # a running count
+    span = int(rows[-1]["agent_steps"]) - int(rows[0]["agent_steps"])
+    assert w[1]["episode_length"] == (span / ended if ended else None)
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err

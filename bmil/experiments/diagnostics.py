@@ -64,8 +64,9 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
 
 def windows(run: str | Path, width: int, start: int = 0, end: int | None = None) -> list[dict]:
     """Per window of ``width`` agent steps: the means of the training return (the paper's metric), D's
-    accuracies and reward, the policy's std and the learning rate, and the share of logged updates
-    with D saturated; where a run's swings come from shows here."""
+    accuracies and reward, the policy's std and the learning rate, the share of logged updates with D
+    saturated, the mean length of the episodes that ended in it and the median (clipped-before)
+    gradient norm; where a run's swings come from shows here."""
     c = _read(metrics_file(run))
     steps = np.asarray(c["agent_steps"], float)
     end = steps[-1] if end is None else end
@@ -79,6 +80,11 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
         row = {"from": int(lo), "to": int(lo + width), "saturated_share": float(((ag >= SATURATED) & (ex >= SATURATED)).mean())}
         for k in ("paper_return", "disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std", "lr"):
             row[k] = float(np.nanmean(col(k)[m])) if np.isfinite(col(k)[m]).any() else None
+        # episodes is a running count over all agent streams: steps per episode ended in the window
+        ep, st = col("episodes")[m], steps[m]
+        row["episode_length"] = float((st[-1] - st[0]) / (ep[-1] - ep[0])) if ep[-1] > ep[0] else None
+        gn = col("grad_norm")[m]
+        row["grad_norm_median"] = float(np.nanmedian(gn)) if np.isfinite(gn).any() else None
         out.append(row)
     return out
 
@@ -188,12 +194,13 @@ def main(argv=None) -> int:
     if a.windows:
         for r in a.runs:
             print(f"{r}\n| agent steps | training return | D acc agent / expert | both >= {SATURATED} | "
-                  f"D reward | policy std | lr |\n|---|---|---|---|---|---|---|")
+                  f"D reward | policy std | lr | episode length | grad norm (median) |\n" + "|---" * 9 + "|")
             for w in windows(r, int(a.windows), int(a.start), None if a.end is None else int(a.end)):
                 print(f"| {w['from'] / 1e6:.2f}-{w['to'] / 1e6:.2f}M | {_fmt(w['paper_return'])} | "
                       f"{_fmt(w['disc_acc_agent'], 2)} / {_fmt(w['disc_acc_expert'], 2)} | {_fmt(w['saturated_share'], 2)} | "
                       f"{_fmt(w['gail_reward'], 2)} | {_fmt(w['policy_std'], 2)} | "
-                      f"{'-' if w['lr'] is None else format(w['lr'], '.1e')} |")
+                      f"{'-' if w['lr'] is None else format(w['lr'], '.1e')} | {_fmt(w['episode_length'])} | "
+                      f"{_fmt(w['grad_norm_median'], 1)} |")
         return 0
     rows = [run_diagnostics(r) for r in a.runs]
     print(json.dumps(rows, indent=2 if not a.json else None))
