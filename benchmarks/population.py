@@ -64,7 +64,6 @@ def single_rate(task: str, n: int, seconds: float, sets, root: Path) -> float:
 def population_rate(task: str, n: int, seconds: float, sets, root: Path, profile: bool):
     seeds = list(range(n))
     pop = Population(config(task, 0, sets), seeds, population_outs(root / "pop", seeds))
-    pop._restack()
     warm(pop.update, lambda: all(m.replay is None or m.replay.ready() for m in pop.members))
     prof = cProfile.Profile() if profile else None
     s0, t0 = sum(m.agent_steps for m in pop.members), time.perf_counter()

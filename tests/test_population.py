@@ -33,7 +33,6 @@ def test_each_seed_of_a_population_matches_its_single_seed_run(tmp_path, algo, s
     (the batched matrix products round differently from the per-seed ones)."""
     seeds = [0, 3]
     pop = Population(small(algo, 0, *sets), seeds, population_outs(tmp_path / "pop", seeds))
-    pop._restack()
     singles = [Trainer(small(algo, s, *sets), tmp_path / f"single{s}") for s in seeds]
     first = pop.update()
     for p, tr in zip(first, singles):
@@ -51,7 +50,6 @@ def test_a_population_on_cuda_matches_the_cpu_population_and_resumes(tmp_path, d
     rows = {}
     for dev in ("cpu", device):
         pop = Population(small("bmil", 0, f"run.device={dev}"), seeds, population_outs(tmp_path / dev, seeds))
-        pop._restack()
         rows[dev] = [pop.update() for _ in range(3)]
     for it_cpu, it_dev in zip(rows["cpu"], rows[device]):
         for a, b in zip(it_cpu, it_dev):
@@ -92,7 +90,6 @@ def test_a_nonfinite_seed_stops_alone_and_keeps_its_checkpoint(tmp_path, capsys)
     for m in pop.members:
         m.out.mkdir(parents=True)
         m.begin(resume=False)
-    pop._restack()
     pop.update()
     for m in pop.members:
         m.save_checkpoint()
@@ -137,7 +134,6 @@ def test_a_population_resumes_as_a_whole_even_from_checkpoints_of_different_upda
     for m in pop.members:
         m.out.mkdir(parents=True)
         m.begin(resume=False)
-    pop._restack()
     for u in range(5):
         for m, st in zip(pop.members, pop.update()):
             m.after_update(st, checkpoint=False)

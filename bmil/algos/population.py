@@ -83,6 +83,7 @@ class Population:
         self.disc_names = [n for n, p in template.named_parameters() if id(p) in disc]
         self.model_names = [n for n in self.names if n not in set(self.disc_names)]
         self.stopped: list[tuple[Trainer, str]] = []
+        self.params: dict[str, torch.Tensor] | None = None  # stacked by the first update (or train)
 
     # ---------------------------------------------------------------- stacking
     def _restack(self) -> None:
@@ -138,6 +139,8 @@ class Population:
     # ---------------------------------------------------------------- one iteration of every seed
     def update(self) -> list[dict]:
         """One iteration for every active member; returns their statistics (in member order)."""
+        if self.params is None:
+            self._restack()
         ms, lc, r = self.members, self.cfg.loss, self.cfg.rollout
         frac = 1.0 - ms[0].updates / ms[0].total_updates
         for opt, lr in ((self.model_opt, self.cfg.optim.lr), (self.disc_opt, self.cfg.optim.disc_lr)):
