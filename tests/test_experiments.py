@@ -200,7 +200,9 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
 
     assert main(["publish", str(finished_run), "--results", str(tmp_path / "results")]) == 0
     dest = tmp_path / "results" / "bmil" / "InvertedPendulum-P" / "seed0"
-    assert sorted(p.name for p in dest.iterdir()) == ["config.json", "metrics.csv.gz", "model.pt", "summary.json"]
+    assert sorted(p.name for p in dest.iterdir()) == ["config.json", "metrics.csv.gz", "model.pt", "summary.json",
+                                                       "training.png"]
+    assert (dest / "training.png").stat().st_size < (finished_run / "training.png").stat().st_size
     full, pub = BMILPolicy.load(finished_run), BMILPolicy.load(dest)
     assert (dest / "model.pt").stat().st_size < (finished_run / "model.pt").stat().st_size
     obs = np.random.default_rng(0).normal(size=(5, full.model.obs_dim)).astype(np.float32)

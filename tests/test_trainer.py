@@ -147,6 +147,9 @@ def test_resume_refuses_a_different_config(tmp_path):
     other = Trainer(small_config(**{"model.window": "paper"}), tmp_path)
     with pytest.raises(ValueError, match=r"different configuration.*model.window: 'original' in the checkpoint, 'paper' now"):
         other.load_checkpoint(tmp_path / "checkpoint.pt")
+    bf16 = Trainer(small_config(**{"run.precision": "bf16"}), tmp_path)
+    with pytest.raises(ValueError, match=r"run.precision: 'fp32' in the checkpoint, 'bf16' now"):
+        bf16.load_checkpoint(tmp_path / "checkpoint.pt")
     (tmp_path / "checkpoint.pt").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="cannot read checkpoint"):
         tr.load_checkpoint(tmp_path / "checkpoint.pt")
@@ -177,7 +180,7 @@ def test_envpool_backend_trains(tmp_path):
     assert tr.agent_steps == 3 * 4 * 5 and np.isfinite(stats["policy_loss"])
 
 
-@pytest.mark.parametrize("kind", ["gru", "lstm", "transformer"])
+@pytest.mark.parametrize("kind", list(BELIEFS))
 @pytest.mark.parametrize("K", [1, 3])
 def test_joint_unroll_equals_one_unroll_per_group(K, kind):
     """Agent and expert streams share belief calls; each group's beliefs and carried state are those

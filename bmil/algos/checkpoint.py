@@ -36,15 +36,17 @@ def migrate_checkpoint(s: dict) -> dict:
 
 
 def config_diff(saved: dict, now: dict) -> list[str]:
-    """The fields a resumed run may not change: everything but run.* (run.timesteps included,
-    as the learning-rate schedule depends on it) and the dataset's path (its content is compared)."""
+    """The fields a resumed run may not change: everything but run.* and the dataset's path (its
+    content is compared). Of run.*, run.timesteps (the learning-rate schedule depends on it) and
+    run.precision (it changes the arithmetic) may not change either."""
     saved = migrate(saved)
     diff = [f"{sec}.{k}: {saved[sec].get(k)!r} in the checkpoint, {now[sec][k]!r} now"
             for sec in ("model", "loss", "optim", "rollout") for k in now[sec] if saved[sec].get(k) != now[sec][k]]
     diff += [f"{k}: {saved.get(k)!r} in the checkpoint, {now[k]!r} now"
              for k in ("algo", "task", "seed", "demos_clip_actions") if saved.get(k, now[k]) != now[k]]
-    if saved["run"]["timesteps"] != now["run"]["timesteps"]:
-        diff.append(f"run.timesteps: {saved['run']['timesteps']} in the checkpoint, {now['run']['timesteps']} now")
+    for k, before in (("timesteps", None), ("precision", "fp32")):  # checkpoints before bf16 were fp32
+        if saved["run"].get(k, before) != now["run"][k]:
+            diff.append(f"run.{k}: {saved['run'].get(k, before)!r} in the checkpoint, {now['run'][k]!r} now")
     return diff
 
 

@@ -52,9 +52,9 @@ def cmd_video(args) -> None:
 
 def cmd_publish(args) -> None:
     """Copy a finished run's results, compactly, to results/ (no checkpoint, no TensorBoard logs):
-    summary.json, config.json, probe.json, metrics.csv.gz (numbers to 6 significant digits), and
-    model.pt with the acting networks only (belief and actor; `bmil eval` and BMILPolicy.load read
-    it). training.png is left out: `bmil report` draws the curves from the metrics."""
+    summary.json, config.json, probe.json, metrics.csv.gz (numbers to 6 significant digits),
+    training.png drawn small (about 60 kB), and model.pt with the acting networks only (belief and
+    actor; `bmil eval` and BMILPolicy.load read it)."""
     import csv
     import gzip
     import io
@@ -63,6 +63,7 @@ def cmd_publish(args) -> None:
 
     from bmil.algos.policy import BMILPolicy
     from bmil.envs import run_folder
+    from bmil.experiments.plots import plot_run
     from bmil.utils.io import atomic_write, read_json
 
     run = Path(args.run)
@@ -81,8 +82,8 @@ def cmd_publish(args) -> None:
             w.writerow(row if i == 0 else [_six_digits(v) for v in row])
     data = gzip.compress(buf.getvalue().encode(), 9, mtime=0)  # no timestamp: the same bytes each time
     atomic_write(dest / "metrics.csv.gz", lambda p: p.write_bytes(data))
-    for stale in ("metrics.csv", "training.png"):
-        (dest / stale).unlink(missing_ok=True)
+    (dest / "metrics.csv").unlink(missing_ok=True)
+    plot_run(dest, dpi=45)
     BMILPolicy.load(run).save(dest / "model.pt", acting_only=True)
     size = sum(f.stat().st_size for f in dest.iterdir()) / 1e6
     print(f"published {run} -> {dest} ({size:.1f} MB)")
@@ -97,7 +98,7 @@ def _six_digits(v: str) -> str:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("publish", help="copy a finished run's summary, metrics, plot and final weights to results/")
+    s = sub.add_parser("publish", help="copy a finished run's summary, config, gzipped metrics, plot and acting weights to results/")
     s.add_argument("run")
     s.add_argument("--results", default="results")
     s.set_defaults(func=cmd_publish)

@@ -67,7 +67,7 @@ def band(ax, series: list, label: str, color=None, points: int = 200) -> None:
     ax.fill_between(grid, mu - sd, mu + sd, color=color, alpha=0.2)
 
 
-def plot_run(run_dir: str | Path) -> Path:
+def plot_run(run_dir: str | Path, dpi: int = 90) -> Path:
     """Write training.png: returns, discriminator accuracy and every loss term vs agent steps."""
     import matplotlib
 
@@ -77,11 +77,11 @@ def plot_run(run_dir: str | Path) -> Path:
 
     run_dir = Path(run_dir)
     out = run_dir / "training.png"
-    c = _read(metrics_file(run_dir)) if (run_dir / "metrics.csv").exists() else {}
+    c = _read(metrics_file(run_dir)) if metrics_file(run_dir).exists() else {}
     if "agent_steps" not in c:  # a run of fewer than run.log_every updates logs no row
         fig = plt.figure(figsize=(6, 2))
         fig.text(0.5, 0.5, "no metrics logged: the run had fewer updates than run.log_every", ha="center")
-        fig.savefig(out, dpi=90)
+        fig.savefig(out, dpi=dpi)
         plt.close(fig)
         return out
     x = np.asarray(c["agent_steps"])
@@ -113,6 +113,6 @@ def plot_run(run_dir: str | Path) -> Path:
     ax[2].set(title="loss terms (absolute value, smoothed)", xlabel=xlabel, yscale="log")
     ax[2].legend(fontsize=6, ncol=2)
     fig.tight_layout()
-    fig.savefig(out, dpi=90)
+    fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
