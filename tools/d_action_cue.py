@@ -1,4 +1,5 @@
-"""Does a trained discriminator tell agent from expert by actions at the action space's bound?
+"""Does a trained discriminator tell agent from expert by its actions: at the action space's bound,
+or by the policy's noise?
 
     python tools/d_action_cue.py RUN [RUN ...] [--episodes 5] [--json]
 
@@ -10,8 +11,11 @@ finished run (its model.pt holds D), on the run's own task:
   inside     the same agent steps with every component clipped to 0.998 x the bounds (where a
              squashed expert's actions end; meant for bounds symmetric about 0, as MuJoCo's),
              belief and observation unchanged
+  mean       on episodes of the agent acting with its mean action (no noise; the demonstrations
+             hold an expert's mean actions)
 and the agent's share of components at the bound. If "inside" is much closer to "expert" than
-"agent" is, D reads the bound.
+"agent" is, D reads the bound; if "mean" is, D reads the noise (in the action or, through the
+belief, in the history of actions).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bmil.algos.checkpoint import migrate_checkpoint
 from bmil.algos.config import TrainConfig
 from bmil.algos.policy import BMILPolicy, PolicyState
 from bmil.experts.demos import load_or_record_demos
@@ -41,14 +46,14 @@ def load(run: str) -> tuple[BMILPolicy, str]:
     ckpt = path / "checkpoint.pt" if path.is_dir() and not (path / "model.pt").exists() else path
     if ckpt.name != "checkpoint.pt":  # a finished run folder or a model.pt file
         return BMILPolicy.load(run), "model.pt"
-    s = torch.load(ckpt, map_location="cpu", weights_only=False)
+    s = migrate_checkpoint(torch.load(ckpt, map_location="cpu", weights_only=False))
     cfg = TrainConfig.from_dict(s["config"])
     env = make_env(cfg.task)
     with tempfile.TemporaryDirectory() as d:
         torch.save({"model": s["model"], "obs_dim": env.observation_space.shape[0],
-                    "act_dim": env.action_space.shape[0], "config": s["config"], "obs_rms": s["obs_rms"]},
+                    "act_dim": env.action_space.shape[0], "config": s["config"], "obs_rms": s["normalizer"]},
                    Path(d) / "model.pt")
-        steps = (s.get("counters") or {}).get("agent_steps")
+        steps = s["collector"]["steps"]
         return BMILPolicy.load(Path(d) / "model.pt"), f"checkpoint at {steps} agent steps"
 
 
@@ -61,22 +66,26 @@ def measure(run: str, episodes: int = 5, seed: int = 20_000) -> dict:
     low, high = policy._low, policy._high
     inner_low, inner_high = low * 0.998, high * 0.998
     env = make_env(task)
-    p_agent, p_inside, at_bound = [], [], []
+    p_agent, p_inside, at_bound, p_mean = [], [], [], []
     policy.seed(seed)
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        state, start, done = policy.initial_state(1), np.ones(1, np.float32), False
-        while not done:
-            on = torch.as_tensor(policy.normalizer(obs[None].astype(np.float32)))
-            acts, state, b = policy.step(obs[None], state, start)
-            start = np.zeros(1, np.float32)
-            a = torch.as_tensor(acts)
-            b = torch.as_tensor(b)
-            p_agent.append(_d_prob(model, b, on, a))
-            p_inside.append(_d_prob(model, b, on, torch.clamp(a, inner_low, inner_high)))
-            at_bound.append(((a <= low) | (a >= high)).any(-1).numpy())
-            obs, _, term, trunc, _ = env.step(acts[0])
-            done = term or trunc
+    for deterministic in (False, True):
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=seed + ep)
+            state, start, done = policy.initial_state(1), np.ones(1, np.float32), False
+            while not done:
+                on = torch.as_tensor(policy.normalizer(obs[None].astype(np.float32)))
+                acts, state, b = policy.step(obs[None], state, start, deterministic)
+                start = np.zeros(1, np.float32)
+                a = torch.as_tensor(acts)
+                b = torch.as_tensor(b)
+                if deterministic:
+                    p_mean.append(_d_prob(model, b, on, a))
+                else:
+                    p_agent.append(_d_prob(model, b, on, a))
+                    p_inside.append(_d_prob(model, b, on, torch.clamp(a, inner_low, inner_high)))
+                    at_bound.append(((a <= low) | (a >= high)).any(-1).numpy())
+                obs, _, term, trunc, _ = env.step(acts[0])
+                done = term or trunc
     p_expert = []
     for ep in load_or_record_demos(task).view(task, n=episodes):
         o, acts = ep["obs"], ep["actions"]
@@ -91,6 +100,7 @@ def measure(run: str, episodes: int = 5, seed: int = 20_000) -> dict:
     return {"run": run, "source": source, "task": task, "episodes": episodes, "agent_steps": int(len(pa)),
             "p_expert_on_expert": float(np.mean(np.concatenate(p_expert))),
             "p_expert_on_agent": float(pa.mean()), "p_expert_on_agent_inside": float(pi_.mean()),
+            "p_expert_on_agent_mean_action": float(np.concatenate(p_mean).mean()), "mean_action_steps": len(p_mean),
             "agent_steps_with_a_component_at_bound": float(bound.mean()),
             "p_expert_on_agent_at_bound_steps": float(pa[bound].mean()) if bound.any() else None,
             "p_expert_on_same_steps_inside": float(pi_[bound].mean()) if bound.any() else None,
@@ -112,7 +122,8 @@ def main() -> None:
         print(f"{run} ({r['source']}): D's P(expert) on expert {f(r['p_expert_on_expert'])}, agent {f(r['p_expert_on_agent'])}, "
               f"agent pulled inside {f(r['p_expert_on_agent_inside'])}; steps with a component at the bound "
               f"{100 * r['agent_steps_with_a_component_at_bound']:.0f}%: {f(r['p_expert_on_agent_at_bound_steps'])} "
-              f"-> {f(r['p_expert_on_same_steps_inside'])} inside; other steps {f(r['p_expert_on_agent_other_steps'])}")
+              f"-> {f(r['p_expert_on_same_steps_inside'])} inside; other steps {f(r['p_expert_on_agent_other_steps'])}; "
+              f"agent acting with its mean action {f(r['p_expert_on_agent_mean_action'])} ({r['mean_action_steps']} steps)")
 
 
 if __name__ == "__main__":
