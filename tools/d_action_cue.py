@@ -87,7 +87,10 @@ def measure(run: str, episodes: int = 5, seed: int = 20_000) -> dict:
                 obs, _, term, trunc, _ = env.step(acts[0])
                 done = term or trunc
     p_expert = []
-    for ep in load_or_record_demos(task).view(task, n=episodes):
+    # the demonstrations the run trained on (its demos_path), else the task's own
+    cfg_file = Path(run) / "config.json" if Path(run).is_dir() else Path(run).parent / "config.json"
+    demos = json.loads(cfg_file.read_text())["config"].get("demos_path") if cfg_file.exists() else None
+    for ep in load_or_record_demos(task, demos).view(task, n=episodes):
         o, acts = ep["obs"], ep["actions"]
         state = policy.initial_state(1)
         for t in range(len(acts)):

@@ -9,16 +9,16 @@
 # grid's InvertedDoublePendulum-P run. 2 runs of about 35 minutes on one core, plus 4 minutes of
 # recording. Resumable.
 #
-#   OUT=~/bmil-runs/stochastic-demos bash docs/results/stochastic-demos.sh
+#   OUT=~/bmil-runs/stochastic-demos [SEEDS=0-1] bash docs/results/stochastic-demos.sh
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/stochastic-demos}
 mkdir -p "$OUT/demos"
 for task in Hopper InvertedDoublePendulum; do
   [ -f "$OUT/demos/$task.npz" ] || bmil demos record $task --episodes 50 --stochastic --out "$OUT/demos/$task.npz"
-  bmil sweep --algos bmil --tasks $task-P --seeds 0 --timesteps 2000000 --workers 1 \
+  bmil sweep --algos bmil --tasks $task-P --seeds ${SEEDS:-0} --timesteps 2000000 --workers 1 \
     --set rollout.env_backend=envpool --demos "$OUT/demos/$task.npz" --out "$OUT/runs" --resume
 done
-for run in "$OUT"/runs/bmil/*/seed0; do
+for run in "$OUT"/runs/bmil/*/seed*; do
   python -m bmil.experiments.diagnostics "$run" --windows 250000
   python tools/d_action_cue.py "$run" --episodes 3
 done
