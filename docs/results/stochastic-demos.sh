@@ -10,15 +10,18 @@
 # recording. Resumable.
 #
 #   OUT=~/bmil-runs/stochastic-demos [SEEDS=0-1] bash docs/results/stochastic-demos.sh
+#
+# ALGOS=gail-rf TASKS=Hopper STEPS=7500000 SEEDS=0-1 asks whether GAIL-RF's collapse on Hopper-P
+# (fidelity.md) goes with the cue (runs/gail-rf/..., beside BMIL's runs/bmil/...).
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/stochastic-demos}
 mkdir -p "$OUT/demos"
-for task in Hopper InvertedDoublePendulum; do
+for task in ${TASKS:-Hopper InvertedDoublePendulum}; do
   [ -f "$OUT/demos/$task.npz" ] || bmil demos record $task --episodes 50 --stochastic --out "$OUT/demos/$task.npz"
-  bmil sweep --algos bmil --tasks $task-P --seeds ${SEEDS:-0} --timesteps 2000000 --workers 1 \
+  bmil sweep --algos "${ALGOS:-bmil}" --tasks $task-P --seeds "${SEEDS:-0}" --timesteps "${STEPS:-2000000}" --workers 1 \
     --set rollout.env_backend=envpool --demos "$OUT/demos/$task.npz" --out "$OUT/runs" --resume
 done
-for run in "$OUT"/runs/bmil/*/seed*; do
+for run in "$OUT"/runs/*/*/seed*; do
   python -m bmil.experiments.diagnostics "$run" --windows 250000
   python tools/d_action_cue.py "$run" --episodes 3
 done
