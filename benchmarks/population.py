@@ -106,8 +106,8 @@ def main() -> None:
         single = None if a.no_single else single_rate(a.task, a.seeds, a.seconds, sets, root)
         pop, phases = population_rate(a.task, a.seeds, a.seconds, sets, root, a.profile)
     res = {"task": a.task, "seeds": a.seeds, "seconds": a.seconds, "threads": a.threads, "device": a.device,
-           "sets": a.set, "single_steps_per_s": single and round(single, 1), "population_steps_per_s": round(pop, 1),
-           "ratio": single and round(pop / single, 3)}
+           "sets": a.set, "single_steps_per_s": None if single is None else round(single, 1),
+           "population_steps_per_s": round(pop, 1), "ratio": None if single is None else round(pop / single, 3)}
     if phases:
         res["population_profile_share_of_wall"] = phases
     print(json.dumps(res) if a.json else json.dumps(res, indent=2))
