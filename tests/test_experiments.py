@@ -232,3 +232,11 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     assert w[1]["episode_length"] == (span / ended if ended else None)
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err
+
+
+def test_saturation_counts_an_accuracy_of_exactly_the_threshold_however_it_was_written():
+    from bmil.experiments.diagnostics import SATURATED, saturated
+    f32 = float(np.float32(SATURATED))  # 19/20 as a float32 logs as 0.949999988 in a run's own CSV
+    assert f32 < SATURATED
+    assert saturated([f32, SATURATED, 1.0, 0.94, np.nan], [SATURATED, f32, 0.9, 1.0, 1.0]).tolist() == \
+        [True, True, False, False, False]

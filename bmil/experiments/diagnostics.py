@@ -19,6 +19,15 @@ from bmil.experiments.plots import _read, band, finite_series, metrics_file
 from bmil.utils.io import read_json
 
 SATURATED = 0.95  # both D accuracies at or above this: D separates agent from expert (nearly) always
+# An accuracy of exactly 19/20 is logged from float32 as 0.949999988 in a run's own metrics.csv but
+# as 0.95 in a published one (6 digits); the tolerance makes both count it the same.
+_SATURATED_TOL = 1e-6
+
+
+def saturated(acc_agent, acc_expert) -> np.ndarray:
+    """Per logged update: both of D's accuracies at or above ``SATURATED`` (NaN counts as not)."""
+    lo = SATURATED - _SATURATED_TOL
+    return (np.asarray(acc_agent, float) >= lo) & (np.asarray(acc_expert, float) >= lo)
 
 
 def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
@@ -47,7 +56,7 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
         if k in c:
             out[f"{k}_last_third"] = float(np.nanmean(np.asarray(c[k])[third]))
     if "disc_acc_agent" in c:
-        both = (np.asarray(c["disc_acc_agent"]) >= SATURATED) & (np.asarray(c["disc_acc_expert"]) >= SATURATED)
+        both = saturated(c["disc_acc_agent"], c["disc_acc_expert"])
         out["saturated_share_last_third"] = float(both[third].mean())
         after = steps >= min(2_500_000, total / 2)
         out["saturated_share_after_2.5M"] = float(both[after].mean()) if after.any() else None
@@ -77,7 +86,7 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
         if not m.any():
             continue
         ag, ex = col("disc_acc_agent")[m], col("disc_acc_expert")[m]
-        row = {"from": int(lo), "to": int(lo + width), "saturated_share": float(((ag >= SATURATED) & (ex >= SATURATED)).mean())}
+        row = {"from": int(lo), "to": int(lo + width), "saturated_share": float(saturated(ag, ex).mean())}
         for k in ("paper_return", "disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std", "lr"):
             row[k] = float(np.nanmean(col(k)[m])) if np.isfinite(col(k)[m]).any() else None
         # episodes is a running count over all agent streams: steps per episode ended in the window
