@@ -6,6 +6,8 @@ import csv
 import gzip
 from pathlib import Path
 
+import numpy as np
+
 
 def metrics_file(run_dir: str | Path) -> Path:
     """A run's metrics: metrics.csv, or metrics.csv.gz in published results."""
@@ -30,8 +32,6 @@ def _read(path: Path) -> dict[str, list]:
 
 def smooth(y, frac: float = 0.05):
     """A centred moving average over ``frac`` of the series (at least 1 point), NaNs ignored."""
-    import numpy as np
-
     y = np.asarray(y, float)
     w = max(1, int(len(y) * frac)) | 1
     ok = np.isfinite(y)
@@ -43,8 +43,6 @@ def smooth(y, frac: float = 0.05):
 
 def finite_series(c: dict, key: str):
     """(agent steps, values) of one metrics column where the values are finite, or None if < 2 points."""
-    import numpy as np
-
     if c is None or key not in c:
         return None
     x, y = np.asarray(c["agent_steps"]), np.asarray(c[key])
@@ -55,8 +53,6 @@ def finite_series(c: dict, key: str):
 def band(ax, series: list, label: str, color=None, points: int = 200) -> None:
     """Several seeds' curves on one axis: each raw curve faint, the mean over seeds of the smoothed
     curves as a line and one std as a band (over the steps all of them reached)."""
-    import numpy as np
-
     for x, y in series:
         line, = ax.plot(x, y, color=color, alpha=0.12, lw=0.5)
         color = line.get_color()
@@ -73,8 +69,6 @@ def plot_run(run_dir: str | Path, dpi: int = 90) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
     run_dir = Path(run_dir)
     out = run_dir / "training.png"
     c = _read(metrics_file(run_dir)) if metrics_file(run_dir).exists() else {}

@@ -13,6 +13,7 @@ import numpy as np
 
 from bmil.algos.config import ConfigError, TrainConfig
 from bmil.algos.presets import make_config
+from bmil.data.dataset import demos_path
 from bmil.experiments.paper import paper_value
 from bmil.experiments.plots import _read, band, finite_series, metrics_file
 from bmil.utils.io import git_commit, read_json
@@ -242,8 +243,6 @@ def _own_dataset(config: dict) -> bool:
     """Whether a run trained on its task's default dataset (none given, or that very file)."""
     if not config.get("demos_path"):
         return True
-    from bmil.data.dataset import demos_path
-
     try:
         return Path(config["demos_path"]).resolve() == demos_path(config["task"]).resolve()
     except ValueError:  # a task this version does not know
