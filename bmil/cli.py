@@ -160,8 +160,9 @@ def cmd_expert_ship(args) -> None:
 def cmd_demos_record(args) -> None:
     from bmil.policies import record_demos
 
+    actions = {} if args.deterministic is None else {"deterministic": args.deterministic}  # else the library's default
     record_demos(args.task, policy=args.policy, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
-                 stochastic=args.stochastic, algo=args.algo, storage=args.storage)
+                 algo=args.algo, storage=args.storage, **actions)
 
 
 def cmd_demos_info(args) -> None:
@@ -250,8 +251,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="episode i resets with seed + i")
     s.add_argument("--out", default=None, help="dataset file (default: the cache, where training finds it)")
     s.add_argument("--ship", action="store_true", help="write into the package assets (suite tasks only)")
-    s.add_argument("--stochastic", action="store_true",
-                   help="sample the policy's actions instead of taking its mean action")
+    acts = s.add_mutually_exclusive_group()
+    acts.add_argument("--stochastic", dest="deterministic", action="store_false", default=None,
+                      help="sample the policy's actions (the default: docs/results/fidelity.md says why)")
+    acts.add_argument("--deterministic", dest="deterministic", action="store_true",
+                      help="take the policy's mean action instead")
     s.add_argument("--storage", choices=["full", "mujoco-state"], default="full",
                    help="full (default), or mujoco-state: keep the simulator state and recompute the rest on load "
                         "(lossless, for MuJoCo tasks with derived observation blocks such as Humanoid's)")

@@ -21,7 +21,7 @@ import zipfile
 from pathlib import Path
 
 from bmil.data.dataset import cache_path, check_against_task, shipped_path, task_space
-from bmil.data.record import LoadedPolicy, record
+from bmil.data.record import SAMPLED_ACTIONS, LoadedPolicy, record
 from bmil.envs import make_env, parse_task
 from bmil.experts.train import (ALGORITHMS, algo_class, default_config, expert_metadata, file_fingerprint,
                                 load_policy, run_algorithm, shipped_expert)
@@ -141,12 +141,13 @@ def _check_fits(loaded: LoadedPolicy, source) -> None:
 
 
 def record_demos(task: str, policy: str | Path | None = None, episodes: int = 50, seed: int = 0,
-                 out: str | Path | None = None, ship: bool = False, stochastic: bool = False,
+                 out: str | Path | None = None, ship: bool = False, deterministic: bool = not SAMPLED_ACTIONS,
                  algo: str | None = None, storage: str = "full") -> Path:
     """Record ``episodes`` seeded episodes of a policy (see :func:`resolve_policy`; default: the
     shipped expert) into ``out`` (default: the cache, where ``load_demos`` finds it). ``ship``
     writes into the package instead, for the suite's tasks only; ``storage`` is the file layout
-    (``Demonstrations.save``). Returns the path written."""
+    (``Demonstrations.save``). The policy's actions are sampled unless ``deterministic`` (its mean
+    action; see ``bmil.data.record.SAMPLED_ACTIONS``). Returns the path written."""
     spec, _ = parse_task(task)
     if ship and out is not None:
         raise ValueError("give --out or --ship, not both")
@@ -156,10 +157,10 @@ def record_demos(task: str, policy: str | Path | None = None, episodes: int = 50
     path = Path(out) if out is not None else shipped_path(task) if ship else cache_path(task)
     loaded = resolve_policy(policy, task, algo)
     t0 = time.time()
-    d = record(loaded, episodes, seed, deterministic=not stochastic)
+    d = record(loaded, episodes, seed, deterministic=deterministic)
     d = check_against_task(d, **task_space(task), source="recorded data")
     d.save(path, storage=storage)
-    kind = "stochastic" if stochastic else "deterministic"
+    kind = "deterministic" if deterministic else "stochastic"
     print(f"recorded {episodes} {kind} episodes of {spec.name} from {d.metadata['policy']}: return "
           f"{d.episode_returns.mean():.1f} +- {d.episode_returns.std():.1f}, {d.num_steps} steps, "
           f"{time.time() - t0:.0f} s -> {path} ({path.stat().st_size / 1e6:.1f} MB, content sha256 "

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 import sys
@@ -5,6 +6,7 @@ import sys
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from bmil.data.dataset import DatasetError, load_demos, load_file, shipped_path
 
@@ -126,12 +128,13 @@ def test_recording_is_deterministic(tmp_path):
     assert a.metadata["seed"] == 5 and list(a.episode_seeds) == [5, 6, 7]
 
 
-def test_stochastic_recording_samples_the_expert_and_is_seeded(tmp_path):
+def test_recording_samples_the_expert_by_default_and_is_seeded(tmp_path):
     from bmil.policies import record_demos
 
-    det = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "d.npz"))
-    a = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "a.npz", stochastic=True))
-    b = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "b.npz", stochastic=True))
+    det = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "d.npz", deterministic=True))
+    a = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "a.npz"))
+    torch.manual_seed(123)  # the recording seeds its own samples, whatever came before
+    b = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "b.npz"))
     np.testing.assert_array_equal(a.actions, b.actions)  # same seed, same samples
     n = min(len(det.actions), len(a.actions))
     assert not np.allclose(a.actions[:n], det.actions[:n])  # sampled, not the mean action
@@ -192,11 +195,45 @@ def test_missing_dataset_is_regenerated_from_the_shipped_expert(tmp_path, monkey
     ends = np.cumsum(d.episode_lengths) - 1
     assert (d.episode_lengths == 1000).all() and d.truncations[ends].all() and not d.terminations.any()
     np.testing.assert_array_equal(d.episode_returns, shipped.episode_returns)
-    # The states and actions do. Regenerated with torch on another instruction set (ATEN_CPU_CAPABILITY=default),
-    # 96% of the observation entries differ from the shipped ones, by at most 5.9e-4, the actions by at most
-    # 1.2e-3 (docs/guarantees.md); the issue's AMD machine measured 6.6e-4. The balanced pole does not amplify
-    # them, so 5e-3 and 1e-2 leave a margin of 7-8x while a different policy or seed would fail.
-    np.testing.assert_allclose(d.observations, shipped.observations, rtol=0, atol=5e-3)
-    np.testing.assert_allclose(d.actions, shipped.actions, rtol=0, atol=1e-2)
+    # The states and actions do. Regenerated with torch and MKL on another instruction set (docs/guarantees.md),
+    # 96% of the observation entries differ from the shipped ones, by at most 6.0e-3, the actions by at most
+    # 1.05e-2; the expert's sampled actions sway the pole more than its mean action did (then 5.9e-4 and 1.2e-3).
+    # A wrong recording (the mean actions instead of sampled ones) differs by 1.8 or more in every episode's
+    # observations and by 4.2 in the actions, so 0.1 and 0.2 leave a margin of about 17x both ways.
+    np.testing.assert_allclose(d.observations, shipped.observations, rtol=0, atol=0.1)
+    np.testing.assert_allclose(d.actions, shipped.actions, rtol=0, atol=0.2)
     load_or_record_demos(TASK)  # now current: read, not recorded again
     assert "regenerating" not in capsys.readouterr().out
+
+
+def test_a_cache_of_the_experts_mean_actions_is_recorded_again_with_sampled_ones(tmp_path, monkeypatch, capsys):
+    """A cache left by an older bmil, which recorded the expert's mean action, is not trusted: the
+    datasets hold sampled actions (bmil.data.record.SAMPLED_ACTIONS)."""
+    from bmil.data.dataset import cache_dir
+    from bmil.envs import parse_task
+    from bmil.experts import demos as D
+
+    shipped = load_file(shipped_path(TASK))
+    assert shipped.metadata["deterministic_policy"] is False  # the shipped data are sampled too
+    monkeypatch.setattr("bmil.data.dataset.shipped_path", lambda task: tmp_path / "none" / f"{parse_task(task)[0].name}.npz")
+    calls = []
+    monkeypatch.setattr(D, "record_expert_demos", lambda *a, **kw: calls.append((a, kw)) or shipped)
+    cached = cache_dir() / "demos" / f"{TASK}.npz"
+    dataclasses.replace(shipped, metadata=dict(shipped.metadata, deterministic_policy=True)).save(cached)
+    D.load_or_record_demos(TASK)
+    assert "hold the expert's mean actions, not its sampled ones" in capsys.readouterr().out and len(calls) == 1
+    assert "deterministic" not in calls[0][1]  # recorded with the library's default: sampled
+    D.load_or_record_demos(TASK)  # the sampled cache now written is kept
+    assert len(calls) == 1 and load_file(cached).metadata["deterministic_policy"] is False
+
+
+def test_cli_records_sampled_actions_unless_told_deterministic(tmp_path, capsys):
+    from bmil.cli import main
+
+    for flags, det in (([], False), (["--deterministic"], True), (["--stochastic"], False)):
+        out = tmp_path / f"{len(flags)}{det}.npz"
+        assert main(["demos", "record", TASK, "--episodes", "1", "--out", str(out), *flags]) == 0
+        assert load_file(out).metadata["deterministic_policy"] is det
+    with pytest.raises(SystemExit) as e:
+        main(["demos", "record", TASK, "--stochastic", "--deterministic"])
+    assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err

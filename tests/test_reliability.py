@@ -183,7 +183,7 @@ def test_shipped_humanoid_dataset_loads_to_the_recorded_arrays(capsys):
     d = load_demos("Humanoid")
     assert shipped_path("Humanoid").stat().st_size < 20e6
     assert d.num_episodes == 50 and d.full_obs_dim == 348 and list(d.episode_seeds) == list(range(50))
-    assert d.metadata["storage"] == "mujoco-state" and d.metadata["deterministic_policy"] is True
+    assert d.metadata["storage"] == "mujoco-state" and d.metadata["deterministic_policy"] is False  # sampled actions
     assert d.content_hash() == d.metadata["content_sha256"]
     assert load_demos("Humanoid").content_hash() == d.content_hash()  # the second load reads the decode cache
     assert "differ in their last digits" not in capsys.readouterr().err

@@ -11,8 +11,8 @@ finished run (its model.pt holds D), on the run's own task:
   inside     the same agent steps with every component clipped to 0.998 x the bounds (where a
              squashed expert's actions end; meant for bounds symmetric about 0, as MuJoCo's),
              belief and observation unchanged
-  mean       on episodes of the agent acting with its mean action (no noise; the demonstrations
-             hold an expert's mean actions)
+  mean       on episodes of the agent acting with its mean action (no noise, as in demonstrations
+             of an expert's mean actions)
 and the agent's share of components at the bound. If "inside" is much closer to "expert" than
 "agent" is, D reads the bound; if "mean" is, D reads the noise (in the action or, through the
 belief, in the history of actions).

@@ -5,6 +5,10 @@ deterministic=False) -> (actions, state)``: feed-forward SB3 policies ignore ``s
 ``episode_start``, recurrent ones carry their state in it. A policy that acts on a view of a
 task (a trained bmil agent on ``Hopper-P``) reads that view; the dataset stores the base
 task's full observation, from which every view can be cut at load time.
+
+Demonstrations hold the policy's sampled actions by default (``SAMPLED_ACTIONS``): with an
+expert's mean action, the discriminator tells the agent's Gaussian samples from the expert's
+steps by their noise alone (docs/results/fidelity.md, "What D reads").
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from bmil.data.dataset import FORMAT_VERSION, Demonstrations, validate
 from bmil.envs import make_env, parse_task, task_mask
 from bmil.utils.io import git_commit
 
+SAMPLED_ACTIONS = True  # record the policy's sampled actions, not its mean action (see the module's text)
+
 
 @dataclass
 class LoadedPolicy:
@@ -32,13 +38,17 @@ class LoadedPolicy:
     metadata: dict = field(default_factory=dict)
 
 
-def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic: bool = True) -> dict:
-    """Run ``episodes`` episodes of ``task`` side by side, episode i reset with seed + i.
+def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic: bool = not SAMPLED_ACTIONS) -> dict:
+    """Run ``episodes`` episodes of ``task`` side by side, episode i reset with seed + i. Sampled
+    actions (``deterministic=False``) draw on torch's global generator, seeded here with ``seed``
+    (SB3 policies sample from it), so that a second rollout gives the same actions.
 
     One batched ``predict`` per step. A feed-forward policy (its ``predict`` returns no state)
     gets the rows of the running episodes only; a recurrent one gets every row at every step,
     so that its state keeps one row per episode (the actions of finished episodes are dropped).
     """
+    if not deterministic:
+        torch.manual_seed(seed)
     envs = [make_env(task) for _ in range(episodes)]
     viewed = task_mask(task) is not None
     low, high = envs[0].action_space.low, envs[0].action_space.high
@@ -80,15 +90,12 @@ def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic:
                 episode_seeds=np.arange(seed, seed + episodes, dtype=np.int64))
 
 
-def record(source: LoadedPolicy, episodes: int = 50, seed: int = 0, deterministic: bool = True) -> Demonstrations:
-    """Record ``episodes`` episodes of a policy, episode i reset with seed + i.
-
-    ``deterministic`` takes the policy's mean action; otherwise its actions are sampled, with
-    torch seeded by ``seed`` (SB3 policies sample from torch's global generator), so that the
-    action sequences carry the policy's own noise and a second recording is the same.
+def record(source: LoadedPolicy, episodes: int = 50, seed: int = 0,
+           deterministic: bool = not SAMPLED_ACTIONS) -> Demonstrations:
+    """Record ``episodes`` episodes of a policy, episode i reset with seed + i: its sampled
+    actions (seeded, so a second recording is the same), or with ``deterministic`` its mean action.
     """
     spec, _ = parse_task(source.task)
-    torch.manual_seed(seed)
     arrays = rollout_episodes(source.policy, source.task, episodes, seed, deterministic=deterministic)
     meta = {
         "task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION, **source.metadata,

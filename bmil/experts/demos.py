@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from bmil.data.dataset import Demonstrations, cache_path, check_dataset, demos_path, load_demos, load_file
-from bmil.data.record import record
+from bmil.data.record import SAMPLED_ACTIONS, record
 from bmil.envs import parse_task
 from bmil.experts.train import SHIPPED, expert_fingerprint, shipped_expert
 
@@ -18,9 +18,9 @@ DEMO_EPISODES = 50  # the paper's dataset size
 
 
 def record_expert_demos(task: str, episodes: int = DEMO_EPISODES, seed: int = 0,
-                        stochastic: bool = False) -> Demonstrations:
+                        deterministic: bool = not SAMPLED_ACTIONS) -> Demonstrations:
     """Record ``episodes`` episodes of a task's shipped expert (see bmil.data.record.record)."""
-    return record(shipped_expert(task), episodes, seed, deterministic=not stochastic)
+    return record(shipped_expert(task), episodes, seed, deterministic=deterministic)
 
 
 def load_or_record_demos(task: str, path: str | Path | None = None, *, min_length: int = 1,
@@ -47,6 +47,9 @@ def load_or_record_demos(task: str, path: str | Path | None = None, *, min_lengt
         # one's; one recorded from the user's own policy (`demos record --policy`) is kept
         if d.metadata.get("policy", SHIPPED) == SHIPPED and made_by != expert:
             why, d = f"cached demonstrations for {spec.name} came from another expert ({made_by}, shipped: {expert})", None
+        elif d.metadata.get("policy", SHIPPED) == SHIPPED and d.metadata.get("deterministic_policy") != (not SAMPLED_ACTIONS):
+            why, d = (f"cached demonstrations for {spec.name} hold the expert's "
+                      f"{'mean' if SAMPLED_ACTIONS else 'sampled'} actions, not its {'sampled' if SAMPLED_ACTIONS else 'mean'} ones"), None
     if why is not None:
         print(f"{why}: regenerating them from the shipped expert into {p}")
         d = record_expert_demos(spec.name, DEMO_EPISODES, seed=0)

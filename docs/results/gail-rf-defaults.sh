@@ -5,6 +5,9 @@
 # First the control: every behaviour GAIL-RF uses set back to its earlier value, seeds 0 and 1 (if
 # these fall too, no behaviour is to blame). Then seed 0 with the settled defaults and one behaviour
 # set back at a time. 6 runs of about 1 core-hour each (2100-2200 agent steps/s on one core).
+# It trains on the shipped datasets, which hold the experts' sampled actions (docs/experts.md, "Shipped
+# datasets"); the collapses above were on mean-action data (results/paper-grid-mean-actions/), so run it
+# only if the grid's GAIL-RF runs on the new data collapse too, and compare with those (settled= below).
 # Resumable: run it again and finished runs are skipped, the others resume from their checkpoints.
 #
 #   OUT=~/bmil-runs/gail-rf-defaults WORKERS=1 bash docs/results/gail-rf-defaults.sh

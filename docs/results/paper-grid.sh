@@ -13,10 +13,13 @@ set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/paper-grid}
 WORKERS=${WORKERS:-1}
 TASKS=InvertedDoublePendulum-P,Hopper-P,HalfCheetah-P,Walker2d-P,Ant-P,Humanoid-P
-COMMON=(--tasks "$TASKS" --seeds 0-2 --timesteps 7500000 --set rollout.env_backend=auto --workers "$WORKERS")
-# the paper's central claim first (BMIL, then GAIL-RF: docs/results/fidelity.md asks whether GAIL-RF
-# keeps the 2018 defaults), then the cheap feed-forward baselines, then GAIL-RR
-bmil sweep --algos bmil "${COMMON[@]}" --out "$OUT" --resume
-bmil sweep --algos gail-rf "${COMMON[@]}" --out "$OUT" --resume
-bmil sweep --algos gail,gail-stack "${COMMON[@]}" --out "$OUT" --resume
-bmil sweep --algos gail-rr "${COMMON[@]}" --out "$OUT" --resume
+COMMON=(--tasks "$TASKS" --timesteps 7500000 --set rollout.env_backend=auto --workers "$WORKERS")
+# The paper's central claim first: BMIL and GAIL-RF on every task, seed by seed, so that each
+# finished seed gives a whole row of Table 2; then the cheap feed-forward baselines, then GAIL-RR.
+# The datasets are the shipped ones: the experts' sampled actions (docs/experts.md, "Shipped
+# datasets"; the earlier grid on mean actions is in results/paper-grid-mean-actions/).
+for seed in 0 1 2; do
+  bmil sweep --algos bmil,gail-rf "${COMMON[@]}" --seeds $seed --out "$OUT" --resume
+done
+bmil sweep --algos gail,gail-stack "${COMMON[@]}" --seeds 0-2 --out "$OUT" --resume
+bmil sweep --algos gail-rr "${COMMON[@]}" --seeds 0-2 --out "$OUT" --resume
