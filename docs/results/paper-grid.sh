@@ -12,7 +12,7 @@
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/paper-grid}
 WORKERS=${WORKERS:-1}
-TASKS=InvertedDoublePendulum-P,Hopper-P,HalfCheetah-P,Walker2d-P,Ant-P,Humanoid-P
+TASKS=Hopper-P,InvertedDoublePendulum-P,HalfCheetah-P,Walker2d-P,Ant-P,Humanoid-P  # Hopper first: GAIL-RF collapsed there
 COMMON=(--tasks "$TASKS" --timesteps 7500000 --set rollout.env_backend=auto --workers "$WORKERS")
 # The paper's central claim first: BMIL and GAIL-RF on every task, seed by seed, so that each
 # finished seed gives a whole row of Table 2; then the cheap feed-forward baselines, then GAIL-RR.
