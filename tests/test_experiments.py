@@ -240,3 +240,17 @@ def test_saturation_counts_an_accuracy_of_exactly_the_threshold_however_it_was_w
     assert f32 < SATURATED
     assert saturated([f32, SATURATED, 1.0, 0.94, np.nan], [SATURATED, f32, 0.9, 1.0, 1.0]).tolist() == \
         [True, True, False, False, False]
+
+
+def test_diagnostics_name_the_seed_of_a_run_still_going(finished_run, tmp_path, capsys):
+    import shutil
+
+    from bmil.experiments.diagnostics import main as diagnostics
+
+    going = tmp_path / "study" / "seed3"  # the folder's name says 3; the run's config says its own seed
+    going.mkdir(parents=True)
+    for f in ("metrics.csv", "config.json"):  # no summary.json yet
+        shutil.copy(finished_run / f, going / f)
+    seed = json.loads((finished_run / "config.json").read_text())["config"]["seed"]
+    assert diagnostics(["--markdown", f"x={going.parent}"]) == 0
+    assert f"| x | {seed} | " in capsys.readouterr().out and seed != 3
