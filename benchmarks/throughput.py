@@ -50,7 +50,7 @@ def demos_for(task: str, tmp: Path) -> str | None:
         def predict(self, obs, state=None, episode_start=None, deterministic=True):
             return self.rng.uniform(env.action_space.low, env.action_space.high, (len(obs),) + env.action_space.shape), None
 
-    arrays = rollout_episodes(Random(), spec.env_id, 50, 0)
+    arrays = rollout_episodes(Random(), spec.env_id, 50, 0, deterministic=True)  # its own numpy noise
     d = Demonstrations(metadata={"task": spec.name, "env_id": spec.env_id, "format_version": FORMAT_VERSION,
                                  "note": "random actions, for benchmarking only"}, **arrays)
     path = tmp / f"{spec.name}-random.npz"

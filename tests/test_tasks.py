@@ -271,6 +271,12 @@ def test_bmil_run_policy_records_the_full_observation(tmp_path):
     Trainer(cfg, tmp_path / "run").train()
     d = load_file(record_demos("InvertedPendulum", policy=tmp_path / "run", episodes=2, out=tmp_path / "d.npz"))
     assert d.full_obs_dim == 4 and d.metadata["policy_task"] == "InvertedPendulum-P"
+    # the agent samples from its own generator, which each recording reseeds: twice from one loaded policy
+    from bmil.policies import resolve_policy
+
+    loaded = resolve_policy(tmp_path / "run", "InvertedPendulum")
+    first, second = (record(loaded, episodes=2, seed=3) for _ in range(2))
+    np.testing.assert_array_equal(first.actions, second.actions)
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")

@@ -54,11 +54,12 @@ def test_tutorial_path(tmp_path, monkeypatch, capsys):
 
     # demonstrations: the base task's full observation, the view cut at load time
     pend = tmp_path / "pendulum.npz"
-    bmil(capsys, "demos", "record", "Pendulum-v1", "--policy", expert, "--episodes", 2, "--out", pend)
+    bmil(capsys, "demos", "record", "Pendulum-v1", "--policy", expert, "--episodes", 2, "--deterministic", "--out", pend)
     info = json.loads(bmil(capsys, "demos", "info", "Pendulum-v1[0,1]", "--path", pend, "--json"))
     assert (info["task"], info["episodes"], info["obs_dim"], info["full_obs_dim"]) == ("Pendulum-v1[0,1]", 2, 2, 3)
     demos = tmp_path / "my_pendulum.npz"
-    bmil(capsys, "demos", "record", BASE, "--policy", expert / "best_policy.pt", "--episodes", 8, "--out", demos)
+    bmil(capsys, "demos", "record", BASE, "--policy", expert / "best_policy.pt", "--episodes", 8, "--deterministic",
+         "--out", demos)
     info = json.loads(bmil(capsys, "demos", "info", TASK, "--path", demos, "--json"))
     assert (info["task"], info["episodes"], info["obs_dim"], info["full_obs_dim"]) == (TASK, 8, 2, 3)
 

@@ -40,15 +40,25 @@ class LoadedPolicy:
 
 def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic: bool = not SAMPLED_ACTIONS) -> dict:
     """Run ``episodes`` episodes of ``task`` side by side, episode i reset with seed + i. Sampled
-    actions (``deterministic=False``) draw on torch's global generator, seeded here with ``seed``
-    (SB3 policies sample from it), so that a second rollout gives the same actions.
+    actions (``deterministic=False``) are seeded with ``seed`` too, so that a second rollout gives
+    the same actions: SB3 policies sample from torch's global generator, forked here so that the
+    caller's stream (an expert's training, a trainer's initialisation) is left as it was; a bmil
+    policy samples from its own generator, which is reseeded.
 
     One batched ``predict`` per step. A feed-forward policy (its ``predict`` returns no state)
     gets the rows of the running episodes only; a recurrent one gets every row at every step,
     so that its state keeps one row per episode (the actions of finished episodes are dropped).
     """
-    if not deterministic:
+    if deterministic:
+        return _rollout(policy, task, episodes, seed, deterministic)
+    with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
+        if isinstance(getattr(policy, "generator", None), torch.Generator):
+            policy.generator.manual_seed(seed)
+        return _rollout(policy, task, episodes, seed, deterministic)
+
+
+def _rollout(policy, task: str, episodes: int, seed: int, deterministic: bool) -> dict:
     envs = [make_env(task) for _ in range(episodes)]
     viewed = task_mask(task) is not None
     low, high = envs[0].action_space.low, envs[0].action_space.high

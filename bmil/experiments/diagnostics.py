@@ -38,8 +38,9 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     steps = np.asarray(c["agent_steps"])
     total = steps[-1] if len(steps) else 0
     out = {"run": str(run), "agent_steps": int(total)}
-    if (run / "config.json").exists():  # a run still going has its seed here only
-        out["seed"] = read_json(run / "config.json").get("config", {}).get("seed")
+    seed = read_json(run / "config.json").get("config", {}).get("seed") if (run / "config.json").exists() else None
+    if seed is not None:  # a run still going has its seed here only
+        out["seed"] = seed
     s = read_json(run / "summary.json") if (run / "summary.json").exists() else None
     if s is not None:
         out.update(final=s["final_return_mean"], final_std=s["final_return_std"],

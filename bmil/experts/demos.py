@@ -48,8 +48,11 @@ def load_or_record_demos(task: str, path: str | Path | None = None, *, min_lengt
         if d.metadata.get("policy", SHIPPED) == SHIPPED and made_by != expert:
             why, d = f"cached demonstrations for {spec.name} came from another expert ({made_by}, shipped: {expert})", None
         elif d.metadata.get("policy", SHIPPED) == SHIPPED and d.metadata.get("deterministic_policy") != (not SAMPLED_ACTIONS):
-            why, d = (f"cached demonstrations for {spec.name} hold the expert's "
-                      f"{'mean' if SAMPLED_ACTIONS else 'sampled'} actions, not its {'sampled' if SAMPLED_ACTIONS else 'mean'} ones"), None
+            # the cache holds the default kind only; another kind goes to a file of its own (--out, then --demos)
+            had = {True: "mean", False: "sampled", None: "unrecorded"}[d.metadata.get("deterministic_policy")]
+            want = "sampled" if SAMPLED_ACTIONS else "mean"
+            why, d = (f"cached demonstrations for {spec.name} hold the expert's {had} actions, not its {want} ones "
+                      f"(for a dataset of another kind record it with --out FILE and train with --demos FILE)"), None
     if why is not None:
         print(f"{why}: regenerating them from the shipped expert into {p}")
         d = record_expert_demos(spec.name, DEMO_EPISODES, seed=0)

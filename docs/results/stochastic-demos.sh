@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Does the discriminator read the policy's noise? The shipped demonstrations hold each expert's mean
-# action; the agent acts with Gaussian samples. `python tools/d_action_cue.py RUN` finds D's P(expert)
+# Does the discriminator read the policy's noise? The shipped demonstrations held each expert's mean
+# action until this study (they hold its samples since; docs/experts.md); the agent acts with Gaussian samples. `python tools/d_action_cue.py RUN` finds D's P(expert)
 # on the agent's own states as high as on the expert's when the agent acts with its mean action, and
 # far lower with its samples. This records demonstrations with the expert's sampled actions
 # (`bmil demos record TASK --stochastic`) and trains BMIL on them: Hopper-P and
 # InvertedDoublePendulum-P, seed 0, 2M agent steps, every other setting the default. Compare with
-# the same runs on the shipped (mean-action) data: the beliefs study's gru run for Hopper-P, the
+# the same runs on the then shipped (mean-action) data: the beliefs study's gru run for Hopper-P, the
 # grid's InvertedDoublePendulum-P run. 2 runs of about 35 minutes on one core, plus 4 minutes of
 # recording. Resumable.
 #
