@@ -16,14 +16,17 @@ def test_bmil_learns_inverted_pendulum_p(tmp_path):
     10 held-out seeded episodes) within 150k agent steps, for at least one of three seeds tried
     in turn; the first seed that gets there ends the test.
 
-    Spread measured at commit 5554116 (`bmil train --algo bmil --task InvertedPendulum-P --seed S
-    --timesteps 100000 --eval-every 0`, final evaluation on 20 episodes), seeds 0-3, as the machine
-    comes (AVX-512) and with torch on ATEN_CPU_CAPABILITY=default (+ MKL on SSE4.2):
-    deterministic return 1000, 1000, 1000, 638 and 1000, 1000, 1000, 999; stochastic 973, 1000,
-    962, 395 and 930, 968, 980, 619. One run in eight missed 900 at 100k steps, so a single seed
-    and budget would fail on some CPUs (as on the AMD machine where the old one-seed test got
-    818.8). With 150k steps and up to three seeds, a failure needs every seed to miss; at one in
-    eight per seed that is about 0.2%, and the usual cost is one run to its first success.
+    Spread measured at commit 5554116 on the earlier dataset of the expert's mean actions (`bmil
+    train --algo bmil --task InvertedPendulum-P --seed S --timesteps 100000 --eval-every 0`, final
+    evaluation on 20 episodes), seeds 0-3, as the machine comes (AVX-512) and with torch on
+    ATEN_CPU_CAPABILITY=default (+ MKL on SSE4.2): deterministic return 1000, 1000, 1000, 638 and
+    1000, 1000, 1000, 999; stochastic 973, 1000, 962, 395 and 930, 968, 980, 619. One run in eight
+    missed 900 at 100k steps, so a single seed and budget would fail on some CPUs (as on the AMD
+    machine where the old one-seed test got 818.8). With 150k steps and up to three seeds, a
+    failure needs every seed to miss; at one in eight per seed that is about 0.2%, and the usual
+    cost is one run to its first success. Measured again at commit 10ab947 on the dataset of the
+    expert's sampled actions (the same command, final evaluation on 50 episodes): deterministic
+    1000 in all eight runs; stochastic 1000, 1000, 975, 952 and 971, 1000, 978, 975.
     The untrained policy scores below 100, so passing means it learned."""
     expert, history = None, []
     for seed in SEEDS:
