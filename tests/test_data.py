@@ -135,6 +135,11 @@ def test_recording_samples_the_expert_by_default_and_is_seeded(tmp_path):
     a = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "a.npz"))
     torch.manual_seed(123)  # the recording seeds its own samples, whatever came before
     b = load_file(record_demos(TASK, episodes=2, seed=5, out=tmp_path / "b.npz"))
+    np.testing.assert_array_equal(a.actions, b.actions)  # same seed, same samples
+    n = min(len(det.actions), len(a.actions))
+    assert not np.allclose(a.actions[:n], det.actions[:n])  # sampled, not the mean action
+    assert a.metadata["deterministic_policy"] is False and det.metadata["deterministic_policy"] is True
+
     from bmil.data.record import record
     from bmil.experts.train import shipped_expert
 
@@ -144,10 +149,6 @@ def test_recording_samples_the_expert_by_default_and_is_seeded(tmp_path):
     torch.manual_seed(7)
     record(expert, episodes=1, seed=5)  # and leaves the caller's torch stream where it was
     assert torch.equal(torch.rand(3), untouched)
-    np.testing.assert_array_equal(a.actions, b.actions)  # same seed, same samples
-    n = min(len(det.actions), len(a.actions))
-    assert not np.allclose(a.actions[:n], det.actions[:n])  # sampled, not the mean action
-    assert a.metadata["deterministic_policy"] is False and det.metadata["deterministic_policy"] is True
 
 
 def test_cli_demos_info_json():

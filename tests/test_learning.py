@@ -25,7 +25,7 @@ def test_bmil_learns_inverted_pendulum_p(tmp_path):
     machine where the old one-seed test got 818.8). With 150k steps and up to three seeds, a
     failure needs every seed to miss; at one in eight per seed that is about 0.2%, and the usual
     cost is one run to its first success. Measured again at commit 10ab947 (seed 0 as the machine
-    comes at 3d2f3a1, the same training code) on the dataset of the
+    comes at 3d2f3a1 with 10ab947's recording change uncommitted, the same training code) on the dataset of the
     expert's sampled actions (the same command, final evaluation on 50 episodes): deterministic
     1000 in all eight runs; stochastic 1000, 1000, 975, 952 and 971, 1000, 978, 975.
     The untrained policy scores below 100, so passing means it learned."""

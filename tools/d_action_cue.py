@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 from pathlib import Path
 
@@ -33,11 +34,22 @@ from bmil.algos.config import TrainConfig
 from bmil.algos.policy import BMILPolicy, PolicyState
 from bmil.experts.demos import load_or_record_demos
 from bmil.envs import make_env
+from bmil.utils.io import read_json
 
 
 def _d_prob(model, b, on, a) -> np.ndarray:
     x = model.disc_features(b, None, on, detach_belief=True)
     return torch.sigmoid(model.disc(x, a)).cpu().numpy()
+
+
+def check_has_discriminator(run: str) -> None:
+    """A published run's model.pt keeps the acting networks only (`bmil publish`); its D would be
+    the initial one, so such a file is refused before any episode is run."""
+    path = Path(run)
+    file = path / "model.pt" if path.is_dir() else path
+    if file.name == "model.pt" and file.exists() and torch.load(file, map_location="cpu", weights_only=False).get("acting_only"):
+        raise ValueError(f"{file} holds the acting networks only (a published run), not the trained discriminator; "
+                         f"give the run's own folder (its model.pt or checkpoint.pt)")
 
 
 def load(run: str) -> tuple[BMILPolicy, str]:
@@ -89,7 +101,7 @@ def measure(run: str, episodes: int = 5, seed: int = 20_000) -> dict:
     p_expert = []
     # the demonstrations the run trained on (its demos_path), else the task's own
     cfg_file = Path(run) / "config.json" if Path(run).is_dir() else Path(run).parent / "config.json"
-    demos = json.loads(cfg_file.read_text())["config"].get("demos_path") if cfg_file.exists() else None
+    demos = read_json(cfg_file)["config"].get("demos_path") if cfg_file.exists() else None
     for ep in load_or_record_demos(task, demos).view(task, n=episodes):
         o, acts = ep["obs"], ep["actions"]
         state = policy.initial_state(1)
@@ -116,6 +128,12 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
+    try:
+        for run in a.runs:
+            check_has_discriminator(run)
+    except ValueError as e:
+        print(f"d_action_cue: error: {e}", file=sys.stderr)
+        sys.exit(2)
     for run in a.runs:
         r = measure(run, a.episodes)
         if a.json:

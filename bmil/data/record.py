@@ -42,8 +42,8 @@ def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic:
     """Run ``episodes`` episodes of ``task`` side by side, episode i reset with seed + i. Sampled
     actions (``deterministic=False``) are seeded with ``seed`` too, so that a second rollout gives
     the same actions: SB3 policies sample from torch's global generator, forked here so that the
-    caller's stream (an expert's training, a trainer's initialisation) is left as it was; a bmil
-    policy samples from its own generator, which is reseeded.
+    caller's stream (an expert's training, a trainer's initialisation) is left as it was; a policy
+    with its own noise generator and a ``seed(int)`` method to reseed it (``BMILPolicy``) is reseeded.
 
     One batched ``predict`` per step. A feed-forward policy (its ``predict`` returns no state)
     gets the rows of the running episodes only; a recurrent one gets every row at every step,
@@ -53,8 +53,9 @@ def rollout_episodes(policy, task: str, episodes: int, seed: int, deterministic:
         return _rollout(policy, task, episodes, seed, deterministic)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        if isinstance(getattr(policy, "generator", None), torch.Generator):
-            policy.generator.manual_seed(seed)
+        reseed = getattr(policy, "seed", None)
+        if callable(reseed):
+            reseed(seed)
         return _rollout(policy, task, episodes, seed, deterministic)
 
 
