@@ -5,6 +5,10 @@ The tables use the paper's own metric: the mean, over the 24 agent environments,
 latest finished training episode (logged every ``run.log_every`` updates), averaged over the
 last 1% of training (``summary.json`` ``paper_return_last1pct``). A second table gives the
 final evaluation (``run.final_eval_episodes`` episodes on seeds training never uses).
+
+Only runs at the paper's budget (``RunConfig.timesteps``, 10M paper timesteps) with their preset's
+defaults and their task's dataset count; the others are named and left out. The gaps to the paper
+are listed with the figures that explain them (D's accuracies, the policy's std, the seeds).
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bmil.algos.config import RunConfig
 from bmil.envs import TASKS, parse_task
+from bmil.experiments.diagnostics import run_diagnostics
 from bmil.experiments.plots import band, finite_series
 from bmil.experiments.report import _metrics, collect
 from bmil.utils.io import git_commit
@@ -30,22 +36,32 @@ STATS = {
                                        "episode, averaged over the 24 environments and over the last 1% of training)"),
     "eval": ("final_return_mean", "the final evaluation (stochastic policy, on seeds never used in training)"),
 }
+PAPER_BUDGET = RunConfig.timesteps  # agent steps: the paper's 10M timesteps counted the expert streams too
+GAP = 0.05  # a BMIL mean this far below the paper's expert-normalized score is a gap to explain
+# the paper's order, as pairs (higher, lower); each is checked where both methods have runs
+ORDER = [("bmil", "gail-rf"), ("gail-rf", "gail"), ("gail-rf", "gail-stack")]
 
 
-def _cells(runs: list[dict], view: str = "P") -> dict:
-    """(base task, algo) -> list of finished runs' summaries, for the given view."""
-    out = defaultdict(list)
+def _table_runs(runs: list[dict], view: str = "P") -> tuple[dict, list[str]]:
+    """(base task, algo) -> the finished runs that belong in the paper's tables, and a line for each
+    finished run of the suite's tasks that does not (another budget, configuration or dataset)."""
+    out, left_out = defaultdict(list), []
     for r in runs:
-        s = r["summary"]
-        if s is None:
+        if r["summary"] is None:
             continue
         try:
             spec, v = parse_task(r["task"])
         except ValueError:
             continue
-        if str(v) == view and r["algo"] in ALGOS:
-            out[(spec.name, r["algo"])].append(s)
-    return out
+        if str(v) != view or r["base_algo"] not in ALGOS:
+            continue
+        if r["algo"] == r["base_algo"] and r["budget"] == PAPER_BUDGET:
+            out[(spec.name, r["algo"])].append(r)
+        else:
+            why = (f"{r['budget']} agent steps, not {PAPER_BUDGET}" if r["budget"] != PAPER_BUDGET else
+                   f"reported as `{r['algo']}` (another configuration or dataset)")
+            left_out.append(f"{r['base_algo']} / {r['task']} / seed {r['seed']} ({r['dir']}): {why}")
+    return out, left_out
 
 
 def _values(summaries: list[dict], key: str) -> np.ndarray:
@@ -96,19 +112,62 @@ def _normalized(cells: dict, key: str) -> tuple[list[str], dict]:
     return lines, scores
 
 
-def _order(cells: dict, key: str) -> list[str]:
-    """Where the paper's order BMIL > GAIL-RF > {GAIL, GAIL+stack} holds on the means, and where not."""
-    lines = []
+def _means(cells: dict, task: str, key: str) -> dict:
+    return {a: float(v.mean()) for a in ALGOS if len(v := _values(cells.get((task, a), []), key))}
+
+
+def _order(cells: dict, key: str) -> tuple[list[str], dict]:
+    """Where the paper's order BMIL > GAIL-RF > {GAIL, GAIL+stack} holds on the means, pair by pair
+    among the methods with runs, and the pairs that fail per task."""
+    lines, fails = [], {}
     for task, name in ROWS:
-        m = {a: _values(cells.get((task, a), []), key) for a in ALGOS}
-        if not all(len(m[a]) for a in ("bmil", "gail-rf", "gail", "gail-stack")):
+        mu = _means(cells, task, key)
+        pairs = [(hi, lo) for hi, lo in ORDER if hi in mu and lo in mu]
+        if not pairs:
             continue
-        mu = {a: v.mean() for a, v in m.items() if len(v)}
-        ok = mu["bmil"] > mu["gail-rf"] > max(mu["gail"], mu["gail-stack"])
-        lines.append(f"| {name} | {'yes' if ok else 'no'} | " + " > ".join(
-            f"{a} {mu[a]:.0f}" for a in sorted(mu, key=mu.get, reverse=True)) + " |")
-    return (["| task | BMIL > GAIL-RF > {GAIL, GAIL+stack} | means, highest first |", "|---|---|---|"] + lines
-            if lines else [])
+        bad = [(hi, lo) for hi, lo in pairs if not mu[hi] > mu[lo]]
+        if bad:
+            fails[task] = bad
+        verdict = "yes" if not bad else "no: " + ", ".join(f"{lo} >= {hi}" for hi, lo in bad)
+        lacking = [a for a in ("bmil", "gail-rf", "gail", "gail-stack") if a not in mu]
+        lines.append(f"| {name} | {verdict} | " + " > ".join(
+            f"{a} {mu[a]:.0f}" for a in sorted(mu, key=mu.get, reverse=True)) + f" | {', '.join(lacking) or '-'} |")
+    head = ["| task | BMIL > GAIL-RF > {GAIL, GAIL+stack} | means, highest first | no runs yet |", "|---|---|---|---|"]
+    return (head + lines if lines else []), fails
+
+
+def _gaps(table_runs: dict, cells: dict, key: str, fails: dict) -> list[str]:
+    """Each task where BMIL's expert-normalized mean is more than GAP below the paper's, or where the
+    paper's order fails, with each involved run's figures: what an explanation starts from."""
+    out = []
+    for task, name in ROWS:
+        spec, why, algos = TASKS[task], [], []
+        ss = cells.get((task, "bmil"), [])
+        paper = spec.paper_results.get("P", {}).get("bmil")
+        v = np.array([s[key] / s["expert_return"] for s in ss if s.get(key) is not None])
+        if len(v) and paper is not None and v.mean() < paper / spec.expert_target - GAP:
+            why.append(f"BMIL's expert-normalized score {v.mean():.2f} is {paper / spec.expert_target - v.mean():.2f} "
+                       f"below the paper's {paper / spec.expert_target:.2f}")
+            algos.append("bmil")
+        for hi, lo in fails.get(task, []):
+            why.append(f"{lo} is not below {hi}")
+            algos += [a for a in (hi, lo) if a not in algos]
+        if not why:
+            continue
+        out += [f"**{name}**: " + "; ".join(why) + ".", "",
+                "| algo | seed | paper metric, last 1% | final (episodes) | D acc agent / expert, last third | "
+                "both >= 0.95, last third | policy std, last third | periodic evals, second half [min, max] |",
+                "|---|---|---|---|---|---|---|---|"]
+        for algo in algos:
+            for r in sorted(table_runs.get((task, algo), []), key=lambda r: r["seed"]):
+                d = run_diagnostics(r["dir"])
+                f = lambda k, nd=0: "-" if d.get(k) is None else f"{d[k]:.{nd}f}"
+                out.append(f"| {algo} | {r['seed']} | {f('paper_metric_last1pct')} | {f('final')} +- {f('final_std')} "
+                           f"({d.get('final_episodes')}) | {f('disc_acc_agent_last_third', 2)} / "
+                           f"{f('disc_acc_expert_last_third', 2)} | {f('saturated_share_last_third', 2)} | "
+                           f"{f('policy_std_last_third', 2)} | [{f('late_eval_min')}, {f('late_eval_max')}] |")
+        out += ["", f"Where the swings are: `python -m bmil.experiments.diagnostics RUN --windows 500000`.", ""]
+    return out
 
 
 def _iqm(scores: dict, out: Path) -> list[str]:
@@ -130,7 +189,7 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     return lines
 
 
-def _figure(runs: list[dict], out: Path) -> Path:
+def _figure(table_runs: dict, out: Path) -> Path:
     """Six panels like the paper's Figure 7: the paper's metric vs agent steps, mean and std over seeds
     of the smoothed curves, the seeds' raw curves faint behind."""
     import matplotlib
@@ -142,10 +201,8 @@ def _figure(runs: list[dict], out: Path) -> Path:
     colors = dict(zip(ALGOS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for ax, (task, name) in zip(axes.flat, ROWS):
         for algo in ALGOS:
-            series = [finite_series(_metrics(r), "paper_return") for r in runs
-                      if r["algo"] == algo and r["summary"] is not None and str(parse_task(r["task"])[1]) == "P"
-                      and parse_task(r["task"])[0].name == task]
-            series = [x for x in series if x is not None]
+            series = [x for r in table_runs.get((task, algo), [])
+                      if (x := finite_series(_metrics(r), "paper_return")) is not None]
             if series:
                 band(ax, series, algo, colors[algo])
         paper = TASKS[task].paper_results.get("P", {}).get("bmil")
@@ -164,10 +221,12 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -
     out = Path(out)
     runs, missing = collect(paths)
     out.mkdir(parents=True, exist_ok=True)
-    cells = _cells(runs)
+    table_runs, left_out = _table_runs(runs)
+    cells = {k: [r["summary"] for r in rs] for k, rs in table_runs.items()}
     lines = ["# The paper's Tables 1 and 2", "",
              f"Rebuilt by `{command}` at commit {git_commit()}, from {sum(r['summary'] is not None for r in runs)} "
-             f"finished runs.", "",
+             f"finished runs; {sum(map(len, table_runs.values()))} of them at the paper's budget of "
+             f"{PAPER_BUDGET} agent steps with their preset's defaults are in the tables.", "",
              "Each cell: ours, mean +- std over seeds (sample std), then in brackets the paper's number (5 seeds, "
              "10M paper timesteps = 7.5M agent steps) and the gap in units of our seeds' std, and `[n=...]` our "
              "seed count. A gap beyond about +-2 sd is more than the seed spread explains.", ""]
@@ -185,15 +244,24 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -
               "brackets the paper's number divided by its expert level):", ""] + norm + [""]
     lines += ["## Aggregate", "", "rliable interquartile mean of the expert-normalized paper metric:", ""]
     lines += _iqm(scores, out) + [""]
-    order = _order(cells, STATS["paper"][0])
+    order, fails = _order(cells, STATS["paper"][0])
     if order:
-        lines += ["## The paper's order", ""] + order + [""]
-    fig = _figure(runs, out)
+        lines += ["## The paper's order", "", "On the means of the paper's metric, each pair checked where both "
+                  "methods have runs:", ""] + order + [""]
+    gaps = _gaps(table_runs, cells, STATS["paper"][0], fails)
+    lines += ["## Gaps to explain", "", f"Tasks where BMIL's mean falls more than {GAP} below the paper's "
+              "expert-normalized score, or where the paper's order fails, with each run's figures (D accuracies "
+              "and its saturated share, both >= 0.95, over the last third of logged updates):", ""]
+    lines += gaps or ["None among the finished runs.", ""]
+    fig = _figure(table_runs, out)
     lines += ["## Learning curves", "", "The paper's metric vs agent steps; lines are the mean over seeds of curves "
               "smoothed over 5% of each run, bands one std, each seed's raw curve faint behind.", "",
               f"![learning curves]({fig.name})", ""]
+    here = f"{Path.cwd()}/"  # run folders as the command line named them: the file is committed
+    if left_out:
+        lines += ["## Runs left out of the tables", ""] + [f"- {m.replace(here, '')}" for m in sorted(left_out)] + [""]
     if missing:
-        lines += ["## Runs not yet finished", ""] + [f"- {m}" for m in missing] + [""]
+        lines += ["## Runs not yet finished", ""] + [f"- {m.replace(here, '')}" for m in missing] + [""]
     path = out / "paper-tables.md"
     path.write_text("\n".join(lines) + "\n")
     return path

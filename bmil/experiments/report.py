@@ -353,7 +353,8 @@ def _curves(runs, tasks, algos, out: Path) -> Path:
             if series:
                 band(ax, series, algo)
         ax.set(title=task, xlabel="agent steps", ylabel="training episodes' return (stochastic, smoothed)")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # a task whose runs logged no training return has no lines
+            ax.legend(fontsize=8)
     fig.tight_layout()
     path = out / "learning_curves.png"
     fig.savefig(path, dpi=90)

@@ -1,0 +1,95 @@
+"""`bmil report --paper-tables` on a grid of made-up finished runs whose figures are known."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bmil.algos.presets import make_config
+from bmil.cli import main
+
+PAPER = 7_500_000
+
+
+def _run(root, algo, task, seed, last1pct, *, expert=3356.0, budget=PAPER, acc=(0.8, 0.85), change=None):
+    """A finished run folder: config, summary and a metrics log whose D accuracies are constant."""
+    d = root / algo / task / f"seed{seed}"
+    d.mkdir(parents=True)
+    cfg = make_config(algo, task, seed, timesteps=budget)
+    if change:
+        change(cfg)
+    (d / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "commit": "abc"}))
+    (d / "summary.json").write_text(json.dumps({
+        "algo": algo, "task": task, "seed": seed, "agent_steps": budget, "final_return_mean": last1pct + 10,
+        "final_return_std": 5.0, "eval_episodes": 50, "final_return_deterministic_mean": last1pct,
+        "expert_return": expert, "paper_return_last1pct": last1pct}))
+    steps = np.linspace(budget / 30, budget, 30).astype(int)
+    rows = ["agent_steps,paper_return,disc_acc_agent,disc_acc_expert,policy_std,gail_reward,eval_return_stochastic"]
+    rows += [f"{s},{last1pct * (i + 1) / 30:.1f},{acc[0]},{acc[1]},0.3,0.4,{last1pct * (i + 1) / 30 if i % 5 == 4 else ''}"
+             for i, s in enumerate(steps)]
+    (d / "metrics.csv").write_text("\n".join(rows) + "\n")
+    return d
+
+
+@pytest.fixture(scope="module")
+def tables(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grid")
+    for seed, v in enumerate((2000, 2200, 2400)):
+        _run(root, "bmil", "Hopper-P", seed, v, acc=(0.97, 0.99) if seed == 2 else (0.8, 0.85))
+    for seed, v in enumerate((2500, 2700, 2600)):
+        _run(root, "gail-rf", "Hopper-P", seed, v)
+    for seed, v in enumerate((100, 150, 200)):
+        _run(root, "gail", "Hopper-P", seed, v)
+    for seed, v in enumerate((9300, 9310)):
+        _run(root, "bmil", "InvertedDoublePendulum-P", seed, v, expert=9360.0)
+    # neither belongs in the paper's tables: a shorter budget, and a changed hyperparameter
+    _run(root / "short", "bmil", "Hopper-P", 5, 100, budget=1_000_000)
+    _run(root / "changed", "bmil", "InvertedDoublePendulum-P", 7, 5.0, change=lambda c: setattr(c.loss, "reg_coef", 0.5))
+    out = root / "tables"
+    assert main(["report", str(root), "--out", str(out), "--paper-tables"]) == 0
+    return (out / "paper-tables.md").read_text(), out
+
+
+def test_cells_give_mean_std_the_paper_and_the_gap_in_seed_stds(tables):
+    text, _ = tables
+    # Table 2, paper's metric: GAIL-RR (none), GAIL-RF 2600 +- 100 against 2164, BMIL 2200 +- 200 against 2665
+    assert "| Hopper | - (955) | 2600 +- 100 (2164, +4.4 sd) [n=3] | 2200 +- 200 (2665, -2.3 sd) [n=3] |" in text
+    # Table 1 with the expert column (the datasets' mean return beside the paper's expert level)
+    assert "| Hopper | 150 +- 50 (157, -0.1 sd) [n=3] | - (517) | 2200 +- 200 (2665, -2.3 sd) [n=3] | 3356 (3200) |" \
+        in text
+    # the final-evaluation tables read final_return_mean (each run's last-1% figure + 10 here)
+    assert "| Hopper | - (955) | 2610 +- 100 (2164, +4.5 sd) [n=3] | 2210 +- 200 (2665, -2.3 sd) [n=3] |" in text
+    # the changed-config and short runs are left out, so InvertedDoublePendulum has its two plain seeds only
+    assert "9305 +- 7 (9104, +28.4 sd) [n=2]" in text
+    assert "13 finished runs; 11 of them at the paper's budget" in text
+
+
+def test_runs_off_the_paper_budget_or_defaults_are_named_and_left_out(tables):
+    text, _ = tables
+    left = text.split("## Runs left out of the tables")[1]
+    assert "bmil / Hopper-P / seed 5 (" in left and "1000000 agent steps, not 7500000" in left
+    assert "bmil / InvertedDoublePendulum-P / seed 7 (" in left and "reported as `bmil [config " in left
+
+
+def test_expert_normalized_order_and_aggregate(tables):
+    text, _ = tables
+    assert "| Hopper | 0.66 (0.83) | 0.77 (0.68) | - (0.30) | 0.04 (0.05) | - (0.16) |" in text
+    assert "| Inv.DoublePend. | 0.99 (0.98) |" in text
+    # the order checked pair by pair where both have runs: GAIL-RF above BMIL breaks it on Hopper
+    assert "| Hopper | no: gail-rf >= bmil | gail-rf 2600 > bmil 2200 > gail 150 | gail-stack |" in text
+    # IQM over Hopper's 3 seeds (3 values: nothing trimmed, so the mean) for the methods that have it
+    agg = text.split("## Aggregate")[1].split("##")[0]
+    assert "Over 1 tasks x 3 seeds" in agg and "| bmil | 0.66 |" in agg and "| gail | 0.04 |" in agg
+
+
+def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
+    text, out = tables
+    gaps = text.split("## Gaps to explain")[1].split("## Learning curves")[0]
+    assert "**Hopper**: BMIL's expert-normalized score 0.66 is 0.18 below the paper's 0.83; gail-rf is not below bmil." \
+        in gaps
+    assert "Inv.DoublePend." not in gaps  # 0.99 against the paper's 0.98
+    rows = [l for l in gaps.splitlines() if l.startswith("| bmil |") or l.startswith("| gail-rf |")]
+    assert len(rows) == 6  # three seeds of each method of the failing pair
+    assert "| bmil | 2 | 2400 | 2410 +- 5 (50) | 0.97 / 0.99 | 1.00 | 0.30 |" in gaps  # saturated all along
+    assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
+    assert (out / "paper_curves.png").stat().st_size > 20_000  # six panels drawn
