@@ -200,14 +200,19 @@ def _figure(table_runs: dict, out: Path) -> Path:
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
     colors = dict(zip(ALGOS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for ax, (task, name) in zip(axes.flat, ROWS):
+        drawn = False
         for algo in ALGOS:
             series = [x for r in table_runs.get((task, algo), [])
                       if (x := finite_series(_metrics(r), "paper_return")) is not None]
             if series:
                 band(ax, series, algo, colors[algo])
+                drawn = True
         paper = TASKS[task].paper_results.get("P", {}).get("bmil")
         if paper is not None:
             ax.axhline(paper, color="k", ls=":", lw=0.8, label="paper BMIL")
+        if not drawn:  # the grid's scale, so that panels read alike while it fills
+            ax.set(xlim=(0, PAPER_BUDGET), ylim=(0, 1.15 * TASKS[task].expert_target))
+            ax.text(0.5, 0.5, "no finished runs yet", transform=ax.transAxes, ha="center", color="0.5")
         ax.set(title=f"{name} (-P)", xlabel="agent steps", ylabel="mean episode return")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -226,7 +231,8 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -
     lines = ["# The paper's Tables 1 and 2", "",
              f"Rebuilt by `{command}` at commit {git_commit()}, from {sum(r['summary'] is not None for r in runs)} "
              f"finished runs; {sum(map(len, table_runs.values()))} of them at the paper's budget of "
-             f"{PAPER_BUDGET} agent steps with their preset's defaults are in the tables.", "",
+             f"{PAPER_BUDGET} agent steps with their preset's defaults are in the tables, of the grid's "
+             f"{len(ALGOS) * len(ROWS) * 3} (the paper's five methods on its six tasks, 3 seeds each).", "",
              "Each cell: ours, mean +- std over seeds (sample std), then in brackets the paper's number (5 seeds, "
              "10M paper timesteps = 7.5M agent steps) and the gap in units of our seeds' std, and `[n=...]` our "
              "seed count. A gap beyond about +-2 sd is more than the seed spread explains.", ""]
