@@ -7,6 +7,7 @@ import pytest
 
 from bmil.algos.presets import make_config
 from bmil.cli import main
+from bmil.experiments.paper_tables import write_paper_tables
 
 PAPER = 7_500_000
 
@@ -47,11 +48,11 @@ def tables(tmp_path_factory):
     _run(root / "changed", "bmil", "InvertedDoublePendulum-P", 7, 5.0, change=lambda c: setattr(c.loss, "reg_coef", 0.5))
     out = root / "tables"
     assert main(["report", str(root), "--out", str(out), "--paper-tables"]) == 0
-    return (out / "paper-tables.md").read_text(), out
+    return (out / "paper-tables.md").read_text(), out, root
 
 
 def test_cells_give_mean_std_the_paper_and_the_gap_in_seed_stds(tables):
-    text, _ = tables
+    text = tables[0]
     # Table 2, paper's metric: GAIL-RR (none), GAIL-RF 2600 +- 100 against 2164, BMIL 2200 +- 200 against 2665
     assert "| Hopper | - (955) | 2600 +- 100 (2164, +4.4 sd) [n=3] | 2200 +- 200 (2665, -2.3 sd) [n=3] |" in text
     # Table 1 with the expert column (the datasets' mean return beside the paper's expert level)
@@ -65,14 +66,14 @@ def test_cells_give_mean_std_the_paper_and_the_gap_in_seed_stds(tables):
 
 
 def test_runs_off_the_paper_budget_or_defaults_are_named_and_left_out(tables):
-    text, _ = tables
+    text = tables[0]
     left = text.split("## Runs left out of the tables")[1]
     assert "bmil / Hopper-P / seed 5 (" in left and "1000000 agent steps, not 7500000" in left
     assert "bmil / InvertedDoublePendulum-P / seed 7 (" in left and "reported as `bmil [config " in left
 
 
 def test_expert_normalized_order_and_aggregate(tables):
-    text, _ = tables
+    text = tables[0]
     assert "| Hopper | 0.66 (0.83) | 0.77 (0.68) | - (0.30) | 0.04 (0.05) | - (0.16) |" in text
     assert "| Inv.DoublePend. | 0.99 (0.98) |" in text
     # the order checked pair by pair where both have runs: GAIL-RF above BMIL breaks it on Hopper
@@ -83,7 +84,7 @@ def test_expert_normalized_order_and_aggregate(tables):
 
 
 def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
-    text, out = tables
+    text, out = tables[:2]
     gaps = text.split("## Gaps to explain")[1].split("## Learning curves")[0]
     assert "**Hopper**: BMIL's expert-normalized score 0.66 is 0.18 below the paper's 0.83; gail-rf is not below bmil." \
         in gaps
@@ -93,3 +94,12 @@ def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
     assert "| bmil | 2 | 2400 | 2410 +- 5 (50) | 0.97 / 0.99 | 1.00 | 0.30 |" in gaps  # saturated all along
     assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
     assert (out / "paper_curves.png").stat().st_size > 20_000  # six panels drawn
+
+
+def test_aggregate_intervals_are_rebuilt_alike(tables):
+    text, _, root = tables
+    again = write_paper_tables([root], root / "again", "cmd").read_text()
+    section = lambda t: t.split("## Aggregate")[1].split("## The paper's order")[0]
+    assert section(again) == section(text)
+    lo, hi = (float(x) for x in section(text).split("| bmil | 0.66 | [")[1].split("]")[0].split(", "))
+    assert lo < 0.66 < hi  # three different seeds: a real interval around the point estimate

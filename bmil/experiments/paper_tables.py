@@ -22,7 +22,7 @@ from bmil.algos.config import RunConfig
 from bmil.envs import TASKS, parse_task
 from bmil.experiments.diagnostics import run_diagnostics
 from bmil.experiments.plots import band, finite_series
-from bmil.experiments.report import _metrics, collect
+from bmil.experiments.report import _metrics, collect, interval_estimates
 from bmil.utils.io import git_commit
 
 # the paper's row order and names
@@ -179,11 +179,10 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     n = min(len(scores[a][t]) for a in algos for t in tasks)
     if n * len(tasks) < 3:
         return ["Not enough finished runs for the aggregate (at least 3 runs per method)."]
-    from rliable import library as rly
     from rliable import metrics
 
     mats = {a: np.array([scores[a][t][:n] for t in tasks]).T for a in algos}  # (runs, tasks)
-    points, cis = rly.get_interval_estimates(mats, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000)
+    points, cis = interval_estimates(mats, lambda x: np.array([metrics.aggregate_iqm(x)]))
     lines = [f"Over {len(tasks)} tasks x {n} seeds:", "", "| method | IQM | 95% CI |", "|---|---|---|"]
     lines += [f"| {a} | {points[a][0]:.2f} | [{cis[a][0][0]:.2f}, {cis[a][1][0]:.2f}] |" for a in algos]
     return lines

@@ -6,6 +6,7 @@ import csv
 import hashlib
 import json
 import sys
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -368,6 +369,16 @@ def _normalizable(finals, task) -> bool:
     return all(x["expert_return"] > 0 for (t, _), ss in finals.items() if t == task for x in ss)
 
 
+def interval_estimates(scores: dict, func, reps: int = 2000):
+    """rliable's stratified-bootstrap point estimates and 95% intervals, from a fixed random stream so
+    that the same runs rebuild the same figures."""
+    from rliable import library as rly
+
+    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch has deprecated
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(0))
+
+
 def _aggregate(finals, tasks, algos, out: Path):
     """rliable interval estimates of expert-normalized final scores across tasks."""
     score = {}
@@ -383,13 +394,12 @@ def _aggregate(finals, tasks, algos, out: Path):
         score[algo] = np.array([c[:n] for c in cols]).T  # (runs, tasks)
     if not score:
         return None, None
-    from rliable import library as rly
     from rliable import metrics
 
     funcs = {"IQM": metrics.aggregate_iqm, "Mean": metrics.aggregate_mean, "Median": metrics.aggregate_median}
     agg = lambda x: np.array([f(x) for f in funcs.values()])
     reps = 2000
-    points, cis = rly.get_interval_estimates(score, agg, reps=reps)
+    points, cis = interval_estimates(score, agg, reps)
     import matplotlib
 
     matplotlib.use("Agg")
