@@ -234,6 +234,32 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     assert "only finished runs are published" in capsys.readouterr().err
 
 
+def test_publish_again_replaces_whole_and_refuses_what_would_lose_a_run(finished_run, copy_run, tmp_path, capsys):
+    """A published run publishes again (gzipped metrics); onto itself, or over the same seed trained
+    otherwise, it is refused before anything is written; a replaced copy keeps no stale file."""
+    from bmil.cli import main
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main(["publish", str(finished_run), "--results", str(first)]) == 0
+    pub = first / "bmil" / "InvertedPendulum-P" / "seed0"
+    assert main(["publish", str(pub), "--results", str(second)]) == 0
+    again = second / "bmil" / "InvertedPendulum-P" / "seed0"
+    assert (again / "metrics.csv.gz").read_bytes() == (pub / "metrics.csv.gz").read_bytes()
+    assert main(["publish", str(pub), "--results", str(first)]) == 2
+    assert "is already the published copy" in capsys.readouterr().err
+    (again / "probe.json").write_text("{}")  # a file the run does not have: gone after publishing again
+    assert main(["publish", str(finished_run), "--results", str(second)]) == 0
+    assert not (again / "probe.json").exists() and not list(again.parent.glob(".seed0*"))
+    other = copy_run("other")
+    top = json.loads((other / "config.json").read_text())
+    top["config"]["loss"]["reg_coef"] = 0.5
+    (other / "config.json").write_text(json.dumps(top))
+    before = {p.name: p.read_bytes() for p in again.iterdir()}
+    assert main(["publish", str(other), "--results", str(second)]) == 2
+    assert "already holds bmil seed 0 trained with other settings" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in again.iterdir()} == before
+
+
 def test_saturation_counts_an_accuracy_of_exactly_the_threshold_however_it_was_written():
     from bmil.experiments.diagnostics import SATURATED, saturated
     f32 = float(np.float32(SATURATED))  # 19/20 as a float32 logs as 0.949999988 in a run's own CSV

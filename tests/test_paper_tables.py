@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from matplotlib.image import imread
 
 from bmil.algos.presets import make_config
 from bmil.cli import main
@@ -69,7 +70,7 @@ def test_runs_off_the_paper_budget_or_defaults_are_named_and_left_out(tables):
     text = tables[0]
     left = text.split("## Runs left out of the tables")[1]
     assert "bmil / Hopper-P / seed 5 (" in left and "1000000 agent steps, not 7500000" in left
-    assert "bmil / InvertedDoublePendulum-P / seed 7 (" in left and "reported as `bmil [config " in left
+    assert "bmil / InvertedDoublePendulum-P / seed 7 (" in left and "settings differ from the preset's: loss.reg_coef" in left
 
 
 def test_expert_normalized_order_and_aggregate(tables):
@@ -93,7 +94,7 @@ def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
     assert len(rows) == 6  # three seeds of each method of the failing pair
     assert "| bmil | 2 | 2400 | 2410 +- 5 (50) | 0.97 / 0.99 | 1.00 | 0.30 |" in gaps  # saturated all along
     assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
-    assert (out / "paper_curves.png").stat().st_size > 20_000  # six panels drawn
+    assert imread(out / "paper_curves.png").shape[:2] == (720, 1350)  # the six panels' figure, 15 x 8 in at 90 dpi
 
 
 def test_aggregate_intervals_are_rebuilt_alike(tables):
@@ -103,3 +104,33 @@ def test_aggregate_intervals_are_rebuilt_alike(tables):
     assert section(again) == section(text)
     lo, hi = (float(x) for x in section(text).split("| bmil | 0.66 | [")[1].split("]")[0].split(", "))
     assert lo < 0.66 < hi  # three different seeds: a real interval around the point estimate
+
+
+def test_each_run_is_judged_on_its_own_budget_settings_dataset_and_seed(tmp_path, capsys):
+    """A longer run beside paper-budget runs leaves them in the table (report.md's columns name the
+    longest budget plainly); unreadable settings, a second dataset and a seed with two different
+    results keep a run out; a copy of a run counts once."""
+    for seed, v in enumerate((2000, 2400, 2000)):
+        _run(tmp_path / "grid", "bmil", "Hopper-P", seed, v)
+    _run(tmp_path / "longer", "bmil", "Hopper-P", 3, 9000, budget=10_000_000)
+    other = _run(tmp_path / "other", "bmil", "Hopper-P", 0, 5000)  # seed 0 again, with other results
+    copy = _run(tmp_path / "xcopy", "bmil", "Hopper-P", 1, 2400)  # seed 1 again, the same results
+    odd = _run(tmp_path / "odd", "bmil", "Hopper-P", 4, 5000)
+    top = json.loads((odd / "config.json").read_text())
+    top["config"]["loss"]["no_such_field"] = 1  # a config this version cannot read
+    (odd / "config.json").write_text(json.dumps(top))
+    for seed, (v, sha) in enumerate(((2500, "a" * 64), (2700, "b" * 64))):
+        d = _run(tmp_path / "grid", "gail-rf", "Hopper-P", seed, v)
+        top = json.loads((d / "config.json").read_text())
+        top["demos_sha256"] = sha
+        (d / "config.json").write_text(json.dumps(top))
+    _run(tmp_path / "grid", "gail", "Hopper-P", 0, 2300)  # above BMIL: the order fails without GAIL-RF in it
+    text = write_paper_tables([tmp_path], tmp_path / "out", "cmd").read_text()
+    assert "| Hopper | - (955) | - (2164) | 2200 +- 283 (2665, -1.6 sd) [n=2] |" in text
+    left = text.split("## Runs left out of the tables")[1]
+    assert "seed 3 (" in left and "10000000 agent steps, not 7500000" in left
+    assert left.count("seed 0 has 2 folders with different results; none is counted") == 2
+    assert f"seed 1 ({copy}): the same results as {tmp_path / 'grid'}" in left and str(other) in left
+    assert f"seed 4 ({odd}): its config.json cannot be read by this version" in left
+    assert left.count("the cell's runs trained on 2 different datasets") == 2
+    assert "| Hopper | no: gail >= bmil | gail 2300 > bmil 2200 | gail-rf, gail-stack |" in text

@@ -54,37 +54,60 @@ def cmd_publish(args) -> None:
     """Copy a finished run's results, compactly, to results/ (no checkpoint, no TensorBoard logs):
     summary.json, config.json, probe.json, metrics.csv.gz (numbers to 6 significant digits),
     training.png drawn small (about 60 kB), and model.pt with the acting networks only (belief and
-    actor; `bmil eval` and BMILPolicy.load read it)."""
+    actor; `bmil eval` and BMILPolicy.load read it). The folder is built beside its destination and
+    swapped in whole, so a failure leaves the published copy as it was and no stale file stays."""
     import csv
     import gzip
     import io
     import shutil
+    import tempfile
     from pathlib import Path
 
     from bmil.algos.policy import BMILPolicy
     from bmil.envs import run_folder
-    from bmil.experiments.plots import plot_run
+    from bmil.experiments.plots import metrics_file, open_metrics, plot_run
+    from bmil.experiments.report import training_settings
     from bmil.utils.io import atomic_write, read_json
 
     run = Path(args.run)
     if not (run / "summary.json").exists():
         raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
+    if not metrics_file(run).exists():
+        raise FileNotFoundError(f"{run} holds no metrics.csv (or metrics.csv.gz): it cannot be published")
     s = read_json(run / "summary.json")
     dest = Path(args.results) / s["algo"] / run_folder(s["task"]) / f"seed{s['seed']}"
-    dest.mkdir(parents=True, exist_ok=True)
-    for name in ("summary.json", "config.json", "probe.json"):
-        if (run / name).exists():
-            shutil.copyfile(run / name, dest / name)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    with open(run / "metrics.csv") as f:
-        for i, row in enumerate(csv.reader(f)):
-            w.writerow(row if i == 0 else [_six_digits(v) for v in row])
-    data = gzip.compress(buf.getvalue().encode(), 9, mtime=0)  # no timestamp: the same bytes each time
-    atomic_write(dest / "metrics.csv.gz", lambda p: p.write_bytes(data))
-    (dest / "metrics.csv").unlink(missing_ok=True)
-    plot_run(dest, dpi=45)
-    BMILPolicy.load(run).save(dest / "model.pt", acting_only=True)
+    if dest.resolve() == run.resolve():
+        raise ValueError(f"{run} is already the published copy; give another --results folder")
+    if (dest / "config.json").exists():  # the same seed trained otherwise must not replace it unnoticed
+        mine, theirs = read_json(run / "config.json"), read_json(dest / "config.json")
+        same = lambda c: (training_settings(c["config"]), c["config"].get("run", {}).get("timesteps"))
+        if same(mine) != same(theirs):
+            raise ValueError(f"{dest} already holds {s['algo']} seed {s['seed']} trained with other settings or "
+                             f"another budget; publish into another --results folder, or remove it first")
+    policy = BMILPolicy.load(run)  # before anything is written: a run whose model does not load fails here
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    try:
+        for name in ("summary.json", "config.json", "probe.json"):
+            if (run / name).exists():
+                shutil.copyfile(run / name, tmp / name)
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        with open_metrics(metrics_file(run)) as f:
+            for i, row in enumerate(csv.reader(f)):
+                w.writerow(row if i == 0 else [_six_digits(v) for v in row])
+        data = gzip.compress(buf.getvalue().encode(), 9, mtime=0)  # no timestamp: the same bytes each time
+        atomic_write(tmp / "metrics.csv.gz", lambda p: p.write_bytes(data))
+        plot_run(tmp, dpi=45)
+        policy.save(tmp / "model.pt", acting_only=True)
+        old = dest.with_name(f".{dest.name}.old")
+        if dest.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            dest.rename(old)
+        tmp.rename(dest)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     size = sum(f.stat().st_size for f in dest.iterdir()) / 1e6
     print(f"published {run} -> {dest} ({size:.1f} MB)")
 

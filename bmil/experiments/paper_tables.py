@@ -13,6 +13,9 @@ are listed with the figures that explain them (D's accuracies, the policy's std,
 
 from __future__ import annotations
 
+import csv
+import json
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -34,18 +37,24 @@ ALGOS = ["bmil", "gail-rf", "gail-rr", "gail", "gail-stack"]
 STATS = {
     "paper": ("paper_return_last1pct", "the paper's metric (each agent environment's latest finished training "
                                        "episode, averaged over the 24 environments and over the last 1% of training)"),
-    "eval": ("final_return_mean", "the final evaluation (stochastic policy, on seeds never used in training)"),
+    "eval": ("final_return_mean", "the final evaluation (stochastic policy, on seeds never used in training); "
+                                  "the paper's numbers beside it are of its training metric, as above"),
 }
+STAT_KEYS = [key for key, _ in STATS.values()]
 PAPER_BUDGET = RunConfig.timesteps  # agent steps: the paper's 10M timesteps counted the expert streams too
 GAP = 0.05  # a BMIL mean this far below the paper's expert-normalized score is a gap to explain
 # the paper's order, as pairs (higher, lower); each is checked where both methods have runs
-ORDER = [("bmil", "gail-rf"), ("gail-rf", "gail"), ("gail-rf", "gail-stack")]
+ORDER = [("bmil", "gail-rf"), ("gail-rf", "gail"), ("gail-rf", "gail-stack"), ("bmil", "gail"), ("bmil", "gail-stack")]
 
 
 def _table_runs(runs: list[dict], view: str = "P") -> tuple[dict, list[str]]:
     """(base task, algo) -> the finished runs that belong in the paper's tables, and a line for each
-    finished run of the suite's tasks that does not (another budget, configuration or dataset)."""
-    out, left_out = defaultdict(list), []
+    finished run of the paper's methods and tasks that does not: another budget, settings that differ
+    from the preset's (or cannot be read), another dataset file, a cell whose runs used several
+    datasets, a seed already in its cell. Each run is judged by its own figures, not by the column
+    names `collect` gives (there the longest budget keeps the plain name, whatever it is)."""
+    cand, left_out = defaultdict(list), []
+    out_line = lambda r, why: left_out.append(f"{r['base_algo']} / {r['task']} / seed {r['seed']} ({r['dir']}): {why}")
     for r in runs:
         if r["summary"] is None:
             continue
@@ -53,14 +62,40 @@ def _table_runs(runs: list[dict], view: str = "P") -> tuple[dict, list[str]]:
             spec, v = parse_task(r["task"])
         except ValueError:
             continue
-        if str(v) != view or r["base_algo"] not in ALGOS:
+        algo = r["base_algo"].split(" [")[0]
+        if str(v) != view or algo not in ALGOS:
             continue
-        if r["algo"] == r["base_algo"] and r["budget"] == PAPER_BUDGET:
-            out[(spec.name, r["algo"])].append(r)
+        if r["base_algo"] != algo:
+            out_line(r, "trained on another dataset file (`--demos`) than the task's own")
+        elif r["budget"] != PAPER_BUDGET:
+            out_line(r, f"{r['budget']} agent steps, not {PAPER_BUDGET}")
+        elif r["settings"] is None:
+            out_line(r, "its config.json cannot be read by this version, so its settings are unknown")
+        elif r["config_diff"]:
+            out_line(r, "settings differ from the preset's: " + ", ".join(sorted(r["config_diff"])))
         else:
-            why = (f"{r['budget']} agent steps, not {PAPER_BUDGET}" if r["budget"] != PAPER_BUDGET else
-                   f"reported as `{r['algo']}` (another configuration or dataset)")
-            left_out.append(f"{r['base_algo']} / {r['task']} / seed {r['seed']} ({r['dir']}): {why}")
+            cand[(spec.name, algo)].append(r)
+    out = defaultdict(list)
+    for key, rs in cand.items():
+        hashes = {r["demos_sha256"] for r in rs if r["demos_sha256"]}
+        if len(hashes) > 1:  # never pooled, and none preferred: `bmil report` gives each dataset a column
+            for r in rs:
+                out_line(r, f"the cell's runs trained on {len(hashes)} different datasets")
+            continue
+        by_seed = defaultdict(list)
+        for r in sorted(rs, key=lambda r: str(r["dir"])):
+            by_seed[r["seed"]].append(r)
+        for seed, copies in sorted(by_seed.items()):
+            # one run in two folders (a published copy beside its run) counts once; two different
+            # runs of one seed count as neither, since which one the table should hold is unknown
+            results = {json.dumps([c["summary"].get(k) for k in STAT_KEYS]) for c in copies}
+            if len(results) == 1:
+                out[key].append(copies[0])
+                for c in copies[1:]:
+                    out_line(c, f"the same results as {copies[0]['dir']}: counted once")
+            else:
+                for c in copies:
+                    out_line(c, f"seed {seed} has {len(copies)} folders with different results; none is counted")
     return out, left_out
 
 
@@ -160,7 +195,14 @@ def _gaps(table_runs: dict, cells: dict, key: str, fails: dict) -> list[str]:
                 "|---|---|---|---|---|---|---|---|"]
         for algo in algos:
             for r in sorted(table_runs.get((task, algo), []), key=lambda r: r["seed"]):
-                d = run_diagnostics(r["dir"])
+                try:
+                    d = run_diagnostics(r["dir"])
+                except (OSError, EOFError, KeyError, IndexError, ValueError, TypeError, csv.Error) as e:
+                    print(f"warning: {r['dir']}: unreadable metrics ({type(e).__name__}); its row shows the "
+                          f"summary only", file=sys.stderr)
+                    d = {"paper_metric_last1pct": r["summary"].get("paper_return_last1pct"),
+                         "final": r["summary"].get("final_return_mean"), "final_std": r["summary"].get("final_return_std"),
+                         "final_episodes": r["summary"].get("eval_episodes")}
                 f = lambda k, nd=0: "-" if d.get(k) is None else f"{d[k]:.{nd}f}"
                 out.append(f"| {algo} | {r['seed']} | {f('paper_metric_last1pct')} | {f('final')} +- {f('final_std')} "
                            f"({d.get('final_episodes')}) | {f('disc_acc_agent_last_third', 2)} / "
@@ -234,7 +276,9 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -
              f"{len(ALGOS) * len(ROWS) * 3} (the paper's five methods on its six tasks, 3 seeds each).", "",
              "Each cell: ours, mean +- std over seeds (sample std), then in brackets the paper's number (5 seeds, "
              "10M paper timesteps = 7.5M agent steps) and the gap in units of our seeds' std, and `[n=...]` our "
-             "seed count. A gap beyond about +-2 sd is more than the seed spread explains.", ""]
+             "seed count. With 3 seeds that std is itself rough (its 95% interval runs from about 0.5 to 6 times "
+             "the value), so a gap of a few sd is a hint to look, not a test; the paper's own spread over its "
+             "5 seeds is given for BMIL only.", ""]
     for stat, (key, what) in STATS.items():
         title = "Tables with the paper's metric" if stat == "paper" else "Tables with the final evaluation"
         lines += [f"## {title}", "", f"Statistic: {what}.", "",

@@ -15,9 +15,14 @@ def metrics_file(run_dir: str | Path) -> Path:
     return p if p.exists() or not p.with_suffix(".csv.gz").exists() else p.with_suffix(".csv.gz")
 
 
-def _read(path: Path) -> dict[str, list]:
+def open_metrics(path: str | Path):
+    """A metrics file opened as text, gzipped (published) or not."""
     path = Path(path)
-    with (gzip.open(path, "rt") if path.suffix == ".gz" else open(path)) as f:
+    return gzip.open(path, "rt") if path.suffix == ".gz" else open(path)
+
+
+def _read(path: Path) -> dict[str, list]:
+    with open_metrics(path) as f:
         rows = list(csv.DictReader(f))
     cols: dict[str, list] = {k: [] for k in (rows[0].keys() if rows else [])}
     for r in rows:

@@ -75,7 +75,7 @@ def collect(paths: list[str | Path]) -> tuple[list[dict], list[str]]:
             algo = c["algo"] if _own_dataset(c) else f"{c['algo']} [{Path(c['demos_path']).stem}]"
             run = {"dir": d, "algo": algo, "task": c["task"], "seed": c["seed"], "summary": None, "probe": None,
                    "budget": (c.get("run") or {}).get("timesteps"), "demos_sha256": top.get("demos_sha256"),
-                   "settings": _training_settings(c)}
+                   "settings": training_settings(c)}
             if (d / "summary.json").exists():
                 run["summary"] = _read_or_skip(d / "summary.json", "run summary", SUMMARY_KEYS)
                 if run["summary"] is None:
@@ -165,7 +165,7 @@ def _flat_settings(cfg: dict) -> dict:
     return flat
 
 
-def _training_settings(config: dict) -> dict | None:
+def training_settings(config: dict) -> dict | None:
     """The settings a run trained with (section.field -> value; a config from before a field existed
     gets the value it ran with), or None where this version cannot read the config."""
     try:
@@ -432,7 +432,7 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
     lines += _datasets(runs)
     lines += _configs(runs)
     lines += ["## Final returns", "",
-              "Mean +- std over seeds of each run's final evaluation (stochastic policy, true task return); "
+              "Mean +- std (sample std) over seeds of each run's final evaluation (stochastic policy, true task return); "
               "in brackets the paper's number (10M paper timesteps = 7.5M agent steps; 5 seeds). "
               "Agent steps are each run's own budget.", ""]
     lines += ["| task | " + " | ".join(algos) + " |", "|---|" + "---|" * len(algos)]
@@ -445,7 +445,7 @@ def write_report(paths: list[str | Path], out: str | Path) -> Path:
             if s:
                 v = np.array([x["final_return_mean"] for x in s])
                 steps = int(np.mean([x["agent_steps"] for x in s]))
-                spread = f" +- {v.std():.1f}" if len(s) > 1 else ""
+                spread = f" +- {v.std(ddof=1):.1f}" if len(s) > 1 else ""  # as the paper tables
                 cells.append(f"{v.mean():.1f}{spread}{paper} [{len(s)} seed{'s' if len(s) > 1 else ''}, {steps} steps]")
             else:
                 cells.append(f"-{paper}")
