@@ -55,14 +55,14 @@ def tables(tmp_path_factory):
 def test_cells_give_mean_std_the_paper_and_the_gap_in_seed_stds(tables):
     text = tables[0]
     # Table 2, paper's metric: GAIL-RR (none), GAIL-RF 2600 +- 100 against 2164, BMIL 2200 +- 200 against 2665
-    assert "| Hopper | - (955) | 2600 +- 100 (2164, +4.4 sd) [n=3] | 2200 +- 200 (2665, -2.3 sd) [n=3] |" in text
+    assert "| Hopper | - (955) | 2600 +- 100 (2164, +4.4 sd) [n=3] | 2200 +- 200 (2665 +- 70, -2.3 sd) [n=3] |" in text
     # Table 1 with the expert column (the datasets' mean return beside the paper's expert level)
-    assert "| Hopper | 150 +- 50 (157, -0.1 sd) [n=3] | - (517) | 2200 +- 200 (2665, -2.3 sd) [n=3] | 3356 (3200) |" \
+    assert "| Hopper | 150 +- 50 (157, -0.1 sd) [n=3] | - (517) | 2200 +- 200 (2665 +- 70, -2.3 sd) [n=3] | 3356 (3200) |" \
         in text
     # the final-evaluation tables read final_return_mean (each run's last-1% figure + 10 here)
-    assert "| Hopper | - (955) | 2610 +- 100 (2164, +4.5 sd) [n=3] | 2210 +- 200 (2665, -2.3 sd) [n=3] |" in text
+    assert "| Hopper | - (955) | 2610 +- 100 (2164, +4.5 sd) [n=3] | 2210 +- 200 (2665 +- 70, -2.3 sd) [n=3] |" in text
     # the changed-config and short runs are left out, so InvertedDoublePendulum has its two plain seeds only
-    assert "9305 +- 7 (9104, +28.4 sd) [n=2]" in text
+    assert "9305 +- 7 (9104 +- 134, +28.4 sd) [n=2]" in text
     assert "13 finished runs; 11 of them at the paper's budget" in text
 
 
@@ -126,7 +126,7 @@ def test_each_run_is_judged_on_its_own_budget_settings_dataset_and_seed(tmp_path
         (d / "config.json").write_text(json.dumps(top))
     _run(tmp_path / "grid", "gail", "Hopper-P", 0, 2300)  # above BMIL: the order fails without GAIL-RF in it
     text = write_paper_tables([tmp_path], tmp_path / "out", "cmd").read_text()
-    assert "| Hopper | - (955) | - (2164) | 2200 +- 283 (2665, -1.6 sd) [n=2] |" in text
+    assert "| Hopper | - (955) | - (2164) | 2200 +- 283 (2665 +- 70, -1.6 sd) [n=2] |" in text
     left = text.split("## Runs left out of the tables")[1]
     assert "seed 3 (" in left and "10000000 agent steps, not 7500000" in left
     assert left.count("seed 0 has 2 folders with different results; none is counted") == 2

@@ -103,15 +103,16 @@ def _values(summaries: list[dict], key: str) -> np.ndarray:
     return np.array([s[key] for s in summaries if s.get(key) is not None], float)
 
 
-def _cell(vals: np.ndarray, paper: float | None) -> str:
+def _cell(vals: np.ndarray, paper: float | None, paper_sd: float | None = None) -> str:
+    theirs = "" if paper is None else f"{paper:.0f}" + (f" +- {paper_sd:.0f}" if paper_sd is not None else "")
     if not len(vals):
-        return f"- ({paper:.0f})" if paper is not None else "-"
+        return f"- ({theirs})" if paper is not None else "-"
     mean, sd = vals.mean(), vals.std(ddof=1) if len(vals) > 1 else float("nan")
     ours = f"{mean:.0f} +- {sd:.0f}" if len(vals) > 1 else f"{mean:.0f}"
     gap = ""
     if paper is not None and len(vals) > 1 and sd > 0:
         gap = f", {(mean - paper) / sd:+.1f} sd"
-    return f"{ours} ({paper:.0f}{gap}) [n={len(vals)}]" if paper is not None else f"{ours} [n={len(vals)}]"
+    return f"{ours} ({theirs}{gap}) [n={len(vals)}]" if paper is not None else f"{ours} [n={len(vals)}]"
 
 
 def _table(cells: dict, columns, key: str, expert_col: bool) -> list[str]:
@@ -121,7 +122,8 @@ def _table(cells: dict, columns, key: str, expert_col: bool) -> list[str]:
         spec = TASKS[task]
         row = []
         for algo, _ in columns:
-            row.append(_cell(_values(cells.get((task, algo), []), key), spec.paper_results.get("P", {}).get(algo)))
+            row.append(_cell(_values(cells.get((task, algo), []), key), spec.paper_results.get("P", {}).get(algo),
+                             spec.paper_std.get("P") if algo == "bmil" else None))  # the paper gives BMIL's only
         if expert_col:
             ex = [s["expert_return"] for a in ALGOS for s in cells.get((task, a), [])]
             row.append(f"{np.mean(ex):.0f} ({spec.expert_target:.0f})" if ex else f"- ({spec.expert_target:.0f})")
@@ -277,8 +279,8 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -
              "Each cell: ours, mean +- std over seeds (sample std), then in brackets the paper's number (5 seeds, "
              "10M paper timesteps = 7.5M agent steps) and the gap in units of our seeds' std, and `[n=...]` our "
              "seed count. With 3 seeds that std is itself rough (its 95% interval runs from about 0.5 to 6 times "
-             "the value), so a gap of a few sd is a hint to look, not a test; the paper's own spread over its "
-             "5 seeds is given for BMIL only.", ""]
+             "the value), so a gap of a few sd is a hint to look, not a test; the paper gives its spread over its "
+             "5 seeds for BMIL only, shown beside its mean.", ""]
     for stat, (key, what) in STATS.items():
         title = "Tables with the paper's metric" if stat == "paper" else "Tables with the final evaluation"
         lines += [f"## {title}", "", f"Statistic: {what}.", "",
