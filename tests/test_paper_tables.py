@@ -81,7 +81,8 @@ def test_expert_normalized_order_and_aggregate(tables):
     assert "| Hopper | no: gail-rf >= bmil | gail-rf 2600 > bmil 2200 > gail 150 | gail-stack |" in text
     # IQM over Hopper's 3 seeds (3 values: nothing trimmed, so the mean) for the methods that have it
     agg = text.split("## Aggregate")[1].split("##")[0]
-    assert "Over 1 tasks x 3 seeds" in agg and "| bmil | 0.66 |" in agg and "| gail | 0.04 |" in agg
+    assert "Over the 1 tasks every method has runs on (Hopper)" in agg
+    assert "| bmil | 3 | 0.66 |" in agg and "| gail | 3 | 0.04 |" in agg
 
 
 def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
@@ -102,7 +103,7 @@ def test_aggregate_intervals_are_rebuilt_alike(tables):
     again = write_paper_tables([root], root / "again", "cmd").read_text()
     section = lambda t: t.split("## Aggregate")[1].split("## The paper's order")[0]
     assert section(again) == section(text)
-    lo, hi = (float(x) for x in section(text).split("| bmil | 0.66 | [")[1].split("]")[0].split(", "))
+    lo, hi = (float(x) for x in section(text).split("| bmil | 3 | 0.66 | [")[1].split("]")[0].split(", "))
     assert lo < 0.66 < hi  # three different seeds: a real interval around the point estimate
 
 
@@ -134,3 +135,4 @@ def test_each_run_is_judged_on_its_own_budget_settings_dataset_and_seed(tmp_path
     assert f"seed 4 ({odd}): its config.json cannot be read by this version" in left
     assert left.count("the cell's runs trained on 2 different datasets") == 2
     assert "| Hopper | no: gail >= bmil | gail 2300 > bmil 2200 | gail-rf, gail-stack |" in text
+    assert "Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)." in text

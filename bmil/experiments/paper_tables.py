@@ -215,21 +215,25 @@ def _gaps(table_runs: dict, cells: dict, key: str, fails: dict) -> list[str]:
 
 
 def _iqm(scores: dict, out: Path) -> list[str]:
-    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs."""
+    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs,
+    on the tasks every method has runs on; each method with as many seeds as it has on all of them."""
     tasks = [t for t, _ in ROWS if all(t in scores.get(a, {}) for a in scores)]
-    algos = [a for a in ALGOS if a in scores and tasks]
+    if not tasks:
+        return ["Not enough finished runs for the aggregate (the methods share no task yet)."]
+    seeds = {a: min(len(scores[a][t]) for t in tasks) for a in ALGOS if a in scores}
+    algos = [a for a in seeds if seeds[a] * len(tasks) >= 3]
     if not algos:
-        return ["Not enough finished runs for the aggregate (every method needs runs on the same tasks)."]
-    n = min(len(scores[a][t]) for a in algos for t in tasks)
-    if n * len(tasks) < 3:
-        return ["Not enough finished runs for the aggregate (at least 3 runs per method)."]
+        return ["Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)."]
     from rliable import metrics
 
-    mats = {a: np.array([scores[a][t][:n] for t in tasks]).T for a in algos}  # (runs, tasks)
+    mats = {a: np.array([scores[a][t][:seeds[a]] for t in tasks]).T for a in algos}  # (runs, tasks)
     points, cis = interval_estimates(mats, lambda x: np.array([metrics.aggregate_iqm(x)]))
-    lines = [f"Over {len(tasks)} tasks x {n} seeds:", "", "| method | IQM | 95% CI |", "|---|---|---|"]
-    lines += [f"| {a} | {points[a][0]:.2f} | [{cis[a][0][0]:.2f}, {cis[a][1][0]:.2f}] |" for a in algos]
-    return lines
+    names = dict(ROWS)
+    lines = [f"Over the {len(tasks)} tasks every method has runs on ({', '.join(names[t] for t in tasks)}):", "",
+             "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
+    lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | [{cis[a][0][0]:.2f}, {cis[a][1][0]:.2f}] |" for a in algos]
+    few = [a for a in seeds if a not in algos]
+    return lines + (["", f"Left out for fewer than 3 runs on those tasks: {', '.join(few)}."] if few else [])
 
 
 def _figure(table_runs: dict, out: Path) -> Path:
