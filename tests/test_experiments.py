@@ -258,6 +258,11 @@ def test_publish_again_replaces_whole_and_refuses_what_would_lose_a_run(finished
     assert main(["publish", str(other), "--results", str(second)]) == 2
     assert "already holds bmil seed 0 trained with other settings" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in again.iterdir()} == before
+    bare = copy_run("bare")
+    (bare / "metrics.csv").unlink()
+    assert main(["publish", str(bare), "--results", str(tmp_path / "third")]) == 2
+    assert "holds no metrics.csv (or metrics.csv.gz): it cannot be published" in capsys.readouterr().err
+    assert not (tmp_path / "third").exists()
 
 
 def test_saturation_counts_an_accuracy_of_exactly_the_threshold_however_it_was_written():

@@ -136,3 +136,14 @@ def test_each_run_is_judged_on_its_own_budget_settings_dataset_and_seed(tmp_path
     assert left.count("the cell's runs trained on 2 different datasets") == 2
     assert "| Hopper | no: gail >= bmil | gail 2300 > bmil 2200 | gail-rf, gail-stack |" in text
     assert "Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)." in text
+
+
+def test_a_gap_run_with_unreadable_metrics_shows_its_summary_and_is_named(tmp_path, capsys):
+    for seed, v in enumerate((2000, 2200)):
+        d = _run(tmp_path, "bmil", "Hopper-P", seed, v)
+    (d / "metrics.csv").write_text("")  # seed 1's log lost: no header, no rows
+    text = write_paper_tables([tmp_path], tmp_path / "out", "cmd").read_text()
+    gaps = text.split("## Gaps to explain")[1].split("## Learning curves")[0]
+    assert "| bmil | 1 | 2200 | 2210 +- 5 (50) | - / - | - | - | [-, -] |" in gaps  # the summary's figures only
+    assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
+    assert f"warning: {d}: unreadable metrics (KeyError); its row shows the summary only" in capsys.readouterr().err

@@ -131,17 +131,24 @@ def _table(cells: dict, columns, key: str, expert_col: bool) -> list[str]:
     return lines
 
 
+def _paper_normalized(task: str, algo: str) -> float | None:
+    """The paper's number for a method on a task, divided by the paper's expert level."""
+    spec = TASKS[task]
+    p = spec.paper_results.get("P", {}).get(algo)
+    return None if p is None else p / spec.expert_target
+
+
 def _normalized(cells: dict, key: str) -> tuple[list[str], dict]:
     """Expert-normalized means (ours by the dataset's return, the paper's by its expert level)."""
     lines = ["| task | " + " | ".join(ALGOS) + " |", "|---|" + "---|" * len(ALGOS)]
     scores = defaultdict(dict)  # algo -> task -> per-seed normalized scores
     for task, name in ROWS:
-        spec, row = TASKS[task], []
+        row = []
         for algo in ALGOS:
             ss = cells.get((task, algo), [])
             v = np.array([s[key] / s["expert_return"] for s in ss if s.get(key) is not None])
-            p = spec.paper_results.get("P", {}).get(algo)
-            paper = f" ({p / spec.expert_target:.2f})" if p is not None else ""
+            p = _paper_normalized(task, algo)
+            paper = f" ({p:.2f})" if p is not None else ""
             row.append(f"{v.mean():.2f}{paper}" if len(v) else f"-{paper}")
             if len(v):
                 scores[algo][task] = v
@@ -173,18 +180,17 @@ def _order(cells: dict, key: str) -> tuple[list[str], dict]:
     return (head + lines if lines else []), fails
 
 
-def _gaps(table_runs: dict, cells: dict, key: str, fails: dict) -> list[str]:
-    """Each task where BMIL's expert-normalized mean is more than GAP below the paper's, or where the
-    paper's order fails, with each involved run's figures: what an explanation starts from."""
+def _gaps(table_runs: dict, scores: dict, fails: dict) -> list[str]:
+    """Each task where BMIL's expert-normalized mean (``scores``, from :func:`_normalized`) is more than
+    GAP below the paper's, or where the paper's order fails, with each involved run's figures: what an
+    explanation starts from."""
     out = []
     for task, name in ROWS:
-        spec, why, algos = TASKS[task], [], []
-        ss = cells.get((task, "bmil"), [])
-        paper = spec.paper_results.get("P", {}).get("bmil")
-        v = np.array([s[key] / s["expert_return"] for s in ss if s.get(key) is not None])
-        if len(v) and paper is not None and v.mean() < paper / spec.expert_target - GAP:
-            why.append(f"BMIL's expert-normalized score {v.mean():.2f} is {paper / spec.expert_target - v.mean():.2f} "
-                       f"below the paper's {paper / spec.expert_target:.2f}")
+        why, algos = [], []
+        v, paper = scores.get("bmil", {}).get(task), _paper_normalized(task, "bmil")
+        if v is not None and paper is not None and v.mean() < paper - GAP:
+            why.append(f"BMIL's expert-normalized score {v.mean():.2f} is {paper - v.mean():.2f} below the paper's "
+                       f"{paper:.2f}")
             algos.append("bmil")
         for hi, lo in fails.get(task, []):
             why.append(f"{lo} is not below {hi}")
@@ -210,7 +216,7 @@ def _gaps(table_runs: dict, cells: dict, key: str, fails: dict) -> list[str]:
                            f"({d.get('final_episodes')}) | {f('disc_acc_agent_last_third', 2)} / "
                            f"{f('disc_acc_expert_last_third', 2)} | {f('saturated_share_last_third', 2)} | "
                            f"{f('policy_std_last_third', 2)} | [{f('late_eval_min')}, {f('late_eval_max')}] |")
-        out += ["", f"Where the swings are: `python -m bmil.experiments.diagnostics RUN --windows 500000`.", ""]
+        out += ["", "Where the swings are: `python -m bmil.experiments.diagnostics RUN --windows 500000`.", ""]
     return out
 
 
@@ -303,7 +309,7 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -
     if order:
         lines += ["## The paper's order", "", "On the means of the paper's metric, each pair checked where both "
                   "methods have runs:", ""] + order + [""]
-    gaps = _gaps(table_runs, cells, STATS["paper"][0], fails)
+    gaps = _gaps(table_runs, scores, fails)
     lines += ["## Gaps to explain", "", f"Tasks where BMIL's mean falls more than {GAP} below the paper's "
               "expert-normalized score, or where the paper's order fails, with each run's figures (D accuracies "
               "and its saturated share, both >= 0.95, over the last third of logged updates):", ""]
