@@ -224,12 +224,6 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     from bmil.experiments.diagnostics import windows
     w = windows(dest, 200)  # 400 steps: two windows, each its own rows' means
     assert [(x["from"], x["to"]) for x in w] == [(0, 200), (200, 400)] and 0 <= w[0]["saturated_share"] <= 1
-    path = metrics_file(dest)
-    with (gzip.open(path, "rt") if path.suffix == ".gz" else path.open()) as f:
-        rows = [r for r in csv.DictReader(f) if 200 <= int(r["agent_steps"]) <= 400]
-    ended = int(rows[-1]["episodes"]) - int(rows[0]["episodes"])  # a running count
-    span = int(rows[-1]["agent_steps"]) - int(rows[0]["agent_steps"])
-    assert w[1]["episode_length"] == (span / ended if ended else None)
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err
 
@@ -271,6 +265,27 @@ def test_saturation_counts_an_accuracy_of_exactly_the_threshold_however_it_was_w
     assert f32 < SATURATED
     assert saturated([f32, SATURATED, 1.0, 0.94, np.nan], [SATURATED, f32, 0.9, 1.0, 1.0]).tolist() == \
         [True, True, False, False, False]
+
+
+def test_window_episode_length_is_not_fooled_by_streams_ending_together(tmp_path):
+    """24 streams whose episodes all end at a 1000-step time limit, logged every 1200 agent steps:
+    each 250k window holds 10 or 11 jumps of the running count. Measured between its edges, the
+    length would be 947 or 1042; between the jumps it is within one log interval of 1000."""
+    from bmil.experiments.diagnostics import windows
+    steps = np.arange(1200, 2_000_001, 1200)
+    episodes = 24 * (steps // 24_000)  # 24 streams x 1000 steps: one jump of 24 every 24k agent steps
+    with (tmp_path / "metrics.csv").open("w") as f:
+        f.write("update,agent_steps,episodes\n" + "".join(f"{i},{s},{e}\n" for i, (s, e) in enumerate(zip(steps, episodes))))
+    w = windows(tmp_path, 250_000)
+    assert len(w) == 8
+    for x in w:
+        assert abs(x["episode_length"] - 1000) <= 1200 / 10 / 24 * 2, x  # the jumps are placed to a log row
+    # streams whose episodes end at random times: the count grows at every row
+    rng = np.random.default_rng(0)
+    with (tmp_path / "metrics.csv").open("w") as f:
+        ep = np.cumsum(rng.poisson(1200 / 40, len(steps)))  # 40-step episodes on average
+        f.write("update,agent_steps,episodes\n" + "".join(f"{i},{s},{e}\n" for i, (s, e) in enumerate(zip(steps, ep))))
+    assert all(35 < x["episode_length"] < 45 for x in windows(tmp_path, 250_000))
 
 
 def test_diagnostics_name_the_seed_of_a_run_still_going(finished_run, tmp_path, capsys):

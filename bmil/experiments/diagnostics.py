@@ -74,11 +74,25 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     return out
 
 
+def _episode_length(steps: np.ndarray, episodes: np.ndarray) -> float | None:
+    """Agent steps per episode ended, from the running episode count logged at ``steps``.
+
+    Measured between the first and the last logged row where the count grew, not between the
+    window's edges: where the streams end their episodes together (a time limit), the count jumps
+    once per limit, and edges falling between jumps would miscount by up to one jump (about 10% on
+    a 250k window of HalfCheetah's 1000-step episodes)."""
+    grew = np.flatnonzero(np.diff(episodes) > 0) + 1
+    if len(grew) >= 2:
+        a, b = grew[0], grew[-1]
+        return float((steps[b] - steps[a]) / (episodes[b] - episodes[a]))
+    return float((steps[-1] - steps[0]) / (episodes[-1] - episodes[0])) if episodes[-1] > episodes[0] else None
+
+
 def windows(run: str | Path, width: int, start: int = 0, end: int | None = None) -> list[dict]:
     """Per window of ``width`` agent steps: the means of the training return (the paper's metric), D's
     accuracies and reward, the policy's std and the learning rate, the share of logged updates with D
-    saturated, the mean length of the episodes that ended in it and the median (clipped-before)
-    gradient norm; where a run's swings come from shows here."""
+    saturated, the mean length of the episodes that ended in it (``_episode_length``) and the median
+    (clipped-before) gradient norm; where a run's swings come from shows here."""
     c = _read(metrics_file(run))
     steps = np.asarray(c["agent_steps"], float)
     end = steps[-1] if end is None else end
@@ -92,9 +106,7 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
         row = {"from": int(lo), "to": int(lo + width), "saturated_share": float(saturated(ag, ex).mean())}
         for k in ("paper_return", "disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std", "lr"):
             row[k] = float(np.nanmean(col(k)[m])) if np.isfinite(col(k)[m]).any() else None
-        # episodes is a running count over all agent streams: steps per episode ended in the window
-        ep, st = col("episodes")[m], steps[m]
-        row["episode_length"] = float((st[-1] - st[0]) / (ep[-1] - ep[0])) if ep[-1] > ep[0] else None
+        row["episode_length"] = _episode_length(steps[m], col("episodes")[m])
         gn = col("grad_norm")[m]
         row["grad_norm_median"] = float(np.nanmedian(gn)) if np.isfinite(gn).any() else None
         out.append(row)
