@@ -1,6 +1,7 @@
 """`bmil report --paper-tables` on a grid of made-up finished runs whose figures are known."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,8 +132,9 @@ def test_each_run_is_judged_on_its_own_budget_settings_dataset_and_seed(tmp_path
     left = text.split("## Runs left out of the tables")[1]
     assert "seed 3 (" in left and "10000000 agent steps, not 7500000" in left
     assert left.count("seed 0 has 2 folders with different results; none is counted") == 2
-    assert f"seed 1 ({copy}): the same results as {tmp_path / 'grid'}" in left and str(other) in left
-    assert f"seed 4 ({odd}): its config.json cannot be read by this version" in left
+    shown = lambda p: str(p).removeprefix(f"{Path.cwd()}/")  # folders under the working directory are shown relative
+    assert f"seed 1 ({shown(copy)}): the same results as {shown(tmp_path / 'grid')}" in left and shown(other) in left
+    assert f"seed 4 ({shown(odd)}): its config.json cannot be read by this version" in left
     assert left.count("the cell's runs trained on 2 different datasets") == 2
     assert "| Hopper | no: gail >= bmil | gail 2300 > bmil 2200 | gail-rf, gail-stack |" in text
     assert "Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)." in text
@@ -147,3 +149,25 @@ def test_a_gap_run_with_unreadable_metrics_shows_its_summary_and_is_named(tmp_pa
     assert "| bmil | 1 | 2200 | 2210 +- 5 (50) | - / - | - | - | [-, -] |" in gaps  # the summary's figures only
     assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
     assert f"warning: {d}: unreadable metrics (KeyError); its row shows the summary only" in capsys.readouterr().err
+
+
+def test_both_files_name_the_commit_read_before_the_report_wrote_anything(tmp_path, monkeypatch):
+    """The report's own files make a checkout dirty: the commit both headers give is the one read
+    before the first was written (a fake git that turns dirty after its first answer)."""
+    import bmil.experiments.paper_tables as pt
+    import bmil.experiments.report as rp
+    import bmil.utils.io as io
+
+    calls = []
+
+    def fake_commit():
+        calls.append(1)
+        return "c0ffee" if len(calls) == 1 else "c0ffee-dirty"
+
+    for mod in (io, rp, pt):
+        monkeypatch.setattr(mod, "git_commit", fake_commit)
+    _run(tmp_path / "grid", "bmil", "Hopper-P", 0, 2000)
+    assert main(["report", str(tmp_path / "grid"), "--out", str(tmp_path / "out"), "--paper-tables"]) == 0
+    for name in ("report.md", "paper-tables.md"):
+        text = (tmp_path / "out" / name).read_text()
+        assert "at commit c0ffee" in text and "dirty" not in text, name

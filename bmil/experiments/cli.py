@@ -19,11 +19,13 @@ def cmd_sweep(args) -> None:
 def cmd_report(args) -> None:
     from bmil.experiments.paper_tables import write_paper_tables
     from bmil.experiments.report import write_report
+    from bmil.utils.io import git_commit
 
-    print(f"report: {write_report(args.runs, args.out)}")
+    commit = git_commit()  # before the report's own files change the tree
+    print(f"report: {write_report(args.runs, args.out, commit)}")
     if args.paper_tables:
         cmd = f"bmil report {' '.join(args.runs)} --out {args.out} --paper-tables"
-        print(f"paper tables: {write_paper_tables(args.runs, args.out, cmd)}")
+        print(f"paper tables: {write_paper_tables(args.runs, args.out, cmd, commit)}")
 
 
 def cmd_probe(args) -> None:

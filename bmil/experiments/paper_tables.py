@@ -275,14 +275,17 @@ def _figure(table_runs: dict, out: Path) -> Path:
     return path
 
 
-def write_paper_tables(paths: list[str | Path], out: str | Path, command: str) -> Path:
+def write_paper_tables(paths: list[str | Path], out: str | Path, command: str, commit: str | None = None) -> Path:
+    """``commit``: the code's commit, taken before ``bmil report`` wrote anything (its own files would
+    otherwise mark the tree dirty); by default, read now."""
     out = Path(out)
+    commit = commit or git_commit()
     runs, missing = collect(paths)
     out.mkdir(parents=True, exist_ok=True)
     table_runs, left_out = _table_runs(runs)
     cells = {k: [r["summary"] for r in rs] for k, rs in table_runs.items()}
     lines = ["# The paper's Tables 1 and 2", "",
-             f"Rebuilt by `{command}` at commit {git_commit()}, from {sum(r['summary'] is not None for r in runs)} "
+             f"Rebuilt by `{command}` at commit {commit}, from {sum(r['summary'] is not None for r in runs)} "
              f"finished runs; {sum(map(len, table_runs.values()))} of them at the paper's budget of "
              f"{PAPER_BUDGET} agent steps with their preset's defaults are in the tables, of the grid's "
              f"{len(ALGOS) * len(ROWS) * 3} (the paper's five methods on its six tasks, 3 seeds each).", "",

@@ -418,14 +418,15 @@ def _aggregate(finals, tasks, algos, out: Path):
     return rows, path
 
 
-def write_report(paths: list[str | Path], out: str | Path) -> Path:
+def write_report(paths: list[str | Path], out: str | Path, commit: str | None = None) -> Path:
     out = Path(out)
+    commit = commit or git_commit()
     runs, missing = collect(paths)  # before anything is written: a wrong folder is an error
     out.mkdir(parents=True, exist_ok=True)
     finals = _finals(runs)
     tasks = sorted({r["task"] for r in runs})
     algos = sorted({r["algo"] for r in runs}, key=lambda a: (a != "bmil", a))
-    lines = ["# bmil report", "", f"Made by `bmil report {' '.join(map(str, paths))} --out {out}` at commit {git_commit()}.",
+    lines = ["# bmil report", "", f"Made by `bmil report {' '.join(map(str, paths))} --out {out}` at commit {commit}.",
              "", f"{len(runs)} runs found, {sum(r['summary'] is not None for r in runs)} finished.", ""]
     if missing:
         lines += ["## Missing or unfinished runs", ""] + [f"- {m}" for m in missing] + [""]
