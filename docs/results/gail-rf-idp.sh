@@ -2,29 +2,36 @@
 # Why GAIL-RF collapses on InvertedDoublePendulum-P (docs/results/gaps.md): the grid's seeds 0 and 1
 # both learn to about 7000 by 1M agent steps, then fall to 15-20-step episodes by 2M, their policy
 # std decayed to 0.07-0.1 and the mean action of the final policy beyond the bound in 59% of steps.
-# Two changes, one at a time, against the grid's own runs of the same seeds (the control):
+# Each row changes the grid's defaults; its control is the grid's own run of the same seed. The grid's
+# budget (7.5M agent steps), so the learning-rate schedule is the grid's; the collapse shows by 2M.
+#
+# Stage 1, the bound (seed 0):
 #   raw-actions:  model.clip_actions=false. D and the belief read the raw Gaussian sample, as the
 #                 2018 code did; the environment clamps what it executes, as before. D can then tell a
 #                 sample beyond the bound from the expert's actions (0.08% of which reach |a| > 0.99).
-#   entropy:      loss.entropy_coef=0.01 (the A2C entropy bonus of OpenAI Baselines), which keeps the
-#                 policy's std from decaying.
-# The grid's budget (7.5M agent steps, so the learning-rate schedule is the grid's); the collapse shows
-# by 2M. 4 runs of about 0.8 core-hours each (2700 agent steps/s on one core). Resumable.
+#   entropy:      loss.entropy_coef=0.01 (the A2C entropy bonus of OpenAI Baselines).
+# Stage 2, the 2018 behaviours GAIL-RF uses (docs/results/fidelity.md, table at the top), seed 0:
+#   earlier:      all of them set back to the earlier defaults (D's gradient unclipped, detach every
+#                 update, time-limit ends bootstrapped, expert streams not partitioned);
+#   model-clip:   the joint clip alone set back;  no-sawtooth: the sawtooth alone set back.
+# About 0.8 core-hours per run at full length (2700 agent steps/s on one core). Resumable.
 #
-#   OUT=~/bmil-runs/gail-rf-idp WORKERS=2 bash docs/results/gail-rf-idp.sh
+#   OUT=~/bmil-runs/gail-rf-idp STAGE=2 bash docs/results/gail-rf-idp.sh
 #   python -m bmil.experiments.diagnostics --markdown grid=results/paper-grid/gail-rf/InvertedDoublePendulum-P \
-#     raw-actions=$OUT/raw-actions/gail-rf/InvertedDoublePendulum-P entropy=$OUT/entropy/gail-rf/InvertedDoublePendulum-P
+#     $(for d in $OUT/*; do echo ${d##*/}=$d/gail-rf/InvertedDoublePendulum-P; done)
+#   python -m bmil.experiments.diagnostics $OUT/ROW/gail-rf/InvertedDoublePendulum-P/seed0 --windows 250000
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/gail-rf-idp}
-WORKERS=${WORKERS:-1}
-S=(--algos gail-rf --tasks InvertedDoublePendulum-P --timesteps 7500000 --workers 1 --set rollout.env_backend=auto --resume)
-for seed in 0 1; do
-  if [ "$WORKERS" -ge 2 ]; then
-    bmil sweep "${S[@]}" --seeds $seed --out "$OUT/raw-actions" --set model.clip_actions=false &
-    bmil sweep "${S[@]}" --seeds $seed --out "$OUT/entropy" --set loss.entropy_coef=0.01
-    wait
-  else
-    bmil sweep "${S[@]}" --seeds $seed --out "$OUT/raw-actions" --set model.clip_actions=false
-    bmil sweep "${S[@]}" --seeds $seed --out "$OUT/entropy" --set loss.entropy_coef=0.01
-  fi
-done
+STAGE=${STAGE:-1}
+S=(--algos gail-rf --tasks InvertedDoublePendulum-P --timesteps 7500000 --workers 1 --set rollout.env_backend=auto
+   --seeds 0 --resume)
+if [ "$STAGE" = 1 ]; then
+  bmil sweep "${S[@]}" --out "$OUT/raw-actions" --set model.clip_actions=false &
+  bmil sweep "${S[@]}" --out "$OUT/entropy" --set loss.entropy_coef=0.01 &
+else
+  bmil sweep "${S[@]}" --out "$OUT/earlier" --set loss.grad_clip=model --set rollout.tbptt=sliding \
+    --set rollout.tbptt_updates=1 --set loss.bootstrap_truncation=true --set rollout.expert_partition=false &
+  bmil sweep "${S[@]}" --out "$OUT/model-clip" --set loss.grad_clip=model &
+  bmil sweep "${S[@]}" --out "$OUT/no-sawtooth" --set rollout.tbptt=sliding --set rollout.tbptt_updates=1 &
+fi
+wait
