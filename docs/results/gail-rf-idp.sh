@@ -14,6 +14,7 @@
 #   earlier:      all of them set back to the earlier defaults (D's gradient unclipped, detach every
 #                 update, time-limit ends bootstrapped, expert streams not partitioned);
 #   model-clip:   the joint clip alone set back;  no-sawtooth: the sawtooth alone set back.
+# Stage 3: no-sawtooth, seed 1 (the grid's seed 1 collapsed as seed 0 did).
 # About 0.8 core-hours per run at full length (2700 agent steps/s on one core). Resumable.
 #
 #   OUT=~/bmil-runs/gail-rf-idp STAGE=2 bash docs/results/gail-rf-idp.sh
@@ -24,7 +25,13 @@ set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/gail-rf-idp}
 STAGE=${STAGE:-1}
 S=(--algos gail-rf --tasks InvertedDoublePendulum-P --timesteps 7500000 --workers 1 --set rollout.env_backend=auto
-   --seeds 0 --resume)
+   --resume)
+if [ "$STAGE" = 3 ]; then
+  S+=(--seeds 1)
+  bmil sweep "${S[@]}" --out "$OUT/no-sawtooth" --set rollout.tbptt=sliding --set rollout.tbptt_updates=1
+  exit
+fi
+S+=(--seeds 0)
 if [ "$STAGE" = 1 ]; then
   bmil sweep "${S[@]}" --out "$OUT/raw-actions" --set model.clip_actions=false &
   bmil sweep "${S[@]}" --out "$OUT/entropy" --set loss.entropy_coef=0.01 &
