@@ -14,12 +14,13 @@
 #   earlier:      all of them set back to the earlier defaults (D's gradient unclipped, detach every
 #                 update, time-limit ends bootstrapped, expert streams not partitioned);
 #   model-clip:   the joint clip alone set back;  no-sawtooth: the sawtooth alone set back.
-# Stage 3: no-sawtooth, seed 1 (the grid's seed 1 collapsed as seed 0 did).
+# Stage 3: no-sawtooth, seed 1 (the grid's seed 1 collapsed as seed 0 did), in a folder of its own
+# (a sweep locks its folder, so it can run beside stage 2).
 # About 0.8 core-hours per run at full length (2700 agent steps/s on one core). Resumable.
 #
 #   OUT=~/bmil-runs/gail-rf-idp STAGE=2 bash docs/results/gail-rf-idp.sh
 #   python -m bmil.experiments.diagnostics --markdown grid=results/paper-grid/gail-rf/InvertedDoublePendulum-P \
-#     $(for d in $OUT/*; do echo ${d##*/}=$d/gail-rf/InvertedDoublePendulum-P; done)
+#     $(for d in $OUT/*; do echo ${d##*/}=$d/gail-rf/InvertedDoublePendulum-P; done)   # one row per seed
 #   python -m bmil.experiments.diagnostics $OUT/ROW/gail-rf/InvertedDoublePendulum-P/seed0 --windows 250000
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/gail-rf-idp}
@@ -28,7 +29,7 @@ S=(--algos gail-rf --tasks InvertedDoublePendulum-P --timesteps 7500000 --worker
    --resume)
 if [ "$STAGE" = 3 ]; then
   S+=(--seeds 1)
-  bmil sweep "${S[@]}" --out "$OUT/no-sawtooth" --set rollout.tbptt=sliding --set rollout.tbptt_updates=1
+  bmil sweep "${S[@]}" --out "$OUT/no-sawtooth-seed1" --set rollout.tbptt=sliding --set rollout.tbptt_updates=1
   exit
 fi
 S+=(--seeds 0)
