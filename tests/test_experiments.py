@@ -1,14 +1,11 @@
 """Sweeps (local and Ray), reports, probes and videos on small real runs."""
 
-import csv
-import gzip
 import json
 import os
 
 import numpy as np
 import pytest
 
-from bmil.experiments.plots import metrics_file
 from bmil.experiments.probe import hidden_sensors, probe_run, ridge_r2
 from bmil.experiments.report import write_report
 from bmil.experiments.sweep import parse_seeds, plan, sweep

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Why GAIL-RF collapses on InvertedDoublePendulum-P (docs/results/gaps.md): the grid's seeds 0 and 1
-# both learn to about 7000 by 1M agent steps, then fall to 15-20-step episodes by 2M, their policy
-# std decayed to 0.07-0.1 and the mean action of the final policy beyond the bound in 59% of steps.
+# Why GAIL-RF collapses on InvertedDoublePendulum-P (docs/results/gaps.md): the grid's seeds 0, 1 and 2
+# all learn to about 7000 by 1M agent steps, then fall to 12-20-step episodes by 2M, their policy
+# std decayed to 0.07-0.1 and the mean action of the final policy at the bound in 59-70% of steps.
 # Each row changes the grid's defaults; its control is the grid's own run of the same seed. The grid's
 # budget (7.5M agent steps), so the learning-rate schedule is the grid's; the collapse shows by 2M.
 #
