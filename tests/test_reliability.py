@@ -18,10 +18,11 @@ import pytest
 from bmil.algos.presets import make_config
 from bmil.cli import main
 from bmil.experiments.report import write_report
+from bmil.experiments.sweep import plan, progress
 from bmil.data.dataset import (DatasetError, Demonstrations, check_against_task, load_demos, load_file, shipped_path,
                                task_space)
 from bmil.utils.io import atomic_write, remove_stale_tmp
-from bmil.utils.lock import FolderLock, LockError
+from bmil.utils.lock import FolderLock, LockError, lock_holder
 
 TASK = "InvertedPendulum"
 
@@ -225,6 +226,62 @@ def test_a_second_sweep_into_one_folder_is_refused_before_it_starts(tmp_path, ca
     err = capsys.readouterr().err
     assert err.startswith(f"bmil: error: {tmp_path} is in use by another bmil process: PID {os.getpid()}")
     assert not (tmp_path / "sweep.json").exists() and not (tmp_path / "bmil").exists()
+
+
+def test_lock_holder_names_only_a_live_holder(tmp_path):
+    assert lock_holder(tmp_path) is None  # no lock file: nothing is created to find that out
+    assert not (tmp_path / ".lock").exists()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        h = lock_holder(tmp_path)
+        assert h["pid"] == holder.pid and h["checked"] is True
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    assert lock_holder(tmp_path) is None  # killed: its details are left, its PID is gone
+    with FolderLock(tmp_path):  # reading the details never takes the lock, so a writer is not turned away
+        assert lock_holder(tmp_path)["pid"] == os.getpid()
+    assert lock_holder(tmp_path) is None  # released
+    (tmp_path / ".lock").write_text(json.dumps({"pid": 4242, "host": "elsewhere"}))
+    assert lock_holder(tmp_path) == {"pid": 4242, "host": "elsewhere", "checked": False}
+
+
+def _metrics(folder, rows):
+    folder.mkdir(parents=True, exist_ok=True)
+    lines = ["update,agent_steps,paper_return,steps_per_s,eval_return_stochastic"]
+    lines += [f"{i},{steps},{ret},{sps}," for i, (steps, ret, sps) in enumerate(rows)]
+    (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_sweep_status_reads_each_run_and_starts_nothing(tmp_path, capsys):
+    specs = plan(["bmil", "gail"], [f"{TASK}-P"], [0, 1, 2], 1_000_000, tmp_path)
+    run = {(s.algo, s.seed): tmp_path / s.algo / f"{TASK}-P" / f"seed{s.seed}" for s in specs}
+    run["bmil", 0].mkdir(parents=True)
+    (run["bmil", 0] / "summary.json").write_text(json.dumps(
+        {"agent_steps": 1_000_000, "agent_steps_per_s": 400.0, "paper_return_last1pct": 990.0, "final_return_mean": 1000.0}))
+    _metrics(run["bmil", 1], [(1000, 5.0, 100.0), (250_000, 80.0, 500.0)])  # killed after its checkpoint
+    (run["bmil", 1] / "checkpoint.pt").write_bytes(b"x")
+    _metrics(run["gail", 0], [(250_000, 7.0, 2000.0)])
+    with FolderLock(run["gail", 0]), FolderLock(tmp_path):  # a run training, and the sweep that started it
+        rows = {(r["algo"], r["seed"]): r for r in progress(specs)}
+        assert main(["sweep", "--algos", "bmil,gail", "--tasks", f"{TASK}-P", "--seeds", "0-2", "--timesteps", "1000000",
+                     "--out", str(tmp_path), "--status"]) in (0, None)
+    assert [rows[k]["state"] for k in [("bmil", 0), ("bmil", 1), ("bmil", 2), ("gail", 0), ("gail", 1)]] == \
+        ["done", "stopped", "new", "running", "new"]
+    assert rows["bmil", 0]["hours_left"] == 0 and rows["bmil", 0]["final_return"] == 1000.0
+    assert rows["bmil", 1]["agent_steps"] == 250_000
+    assert rows["bmil", 1]["hours_left"] == pytest.approx(750_000 / 500.0 / 3600)
+    # a run with no rate of its own goes at the median of its method and task: 400 and 500 steps/s -> 500
+    assert rows["bmil", 2]["rate_from"] == "method and task"
+    assert rows["bmil", 2]["hours_left"] == pytest.approx(1_000_000 / 500.0 / 3600)
+    assert rows["gail", 1]["hours_left"] == pytest.approx(1_000_000 / 2000.0 / 3600)
+    assert rows["gail", 0]["hours_left"] == pytest.approx(750_000 / 2000.0 / 3600)
+    out = capsys.readouterr().out
+    assert out.splitlines()[-1].startswith("6 runs: 1 done, 1 running, 1 stopped, 3 new; 1.5M of 6.0M agent steps (25%)")
+    assert out.splitlines()[4].split()[:4] == ["gail", f"{TASK}-P", "0", "running"]
+    # nothing was created: no folder for the new runs, no manifest, no lock taken
+    assert not run["bmil", 2].exists() and not run["gail", 2].exists() and not (tmp_path / "sweep.json").exists()
 
 
 KILLED_WRITER = """

@@ -6,10 +6,13 @@ import json
 
 
 def cmd_sweep(args) -> None:
-    from bmil.experiments.sweep import parse_seeds, plan, split_names, sweep
+    from bmil.experiments.sweep import format_progress, parse_seeds, plan, progress, split_names, sweep
 
     specs = plan(split_names(args.algos), split_names(args.tasks), parse_seeds(args.seeds), args.timesteps, args.out,
                  args.set, args.eval_episodes, args.demos, population=args.population)
+    if args.status:
+        print(format_progress(progress(specs)))
+        return
     results = sweep(specs, args.out, backend=args.backend, workers=args.workers, address=args.address,
                     cpus_per_run=args.cpus_per_run)
     if any(r["status"] == "failed" for r in results):
@@ -145,6 +148,9 @@ def add_commands(sub) -> None:
     s.add_argument("--resume", action="store_true",
                    help="what a sweep always does: finished runs are skipped, the others resume from their "
                         "checkpoints (accepted as `bmil train --resume` is)")
+    s.add_argument("--status", action="store_true",
+                   help="print where each run of the grid stands (done, running, stopped, new; agent steps, rate, "
+                        "hours left) from its files, and start nothing; safe beside a running sweep")
     s.set_defaults(func=cmd_sweep)
     s = sub.add_parser("report", help="Markdown report with tables, learning curves and aggregates")
     s.add_argument("runs", nargs="+", help="run or sweep folders")

@@ -20,7 +20,7 @@ from pathlib import Path
 from bmil.algos.presets import PRESETS
 from bmil.envs import parse_task, run_folder
 from bmil.utils.io import git_commit, read_json, remove_stale_tmp, write_json
-from bmil.utils.lock import FolderLock
+from bmil.utils.lock import FolderLock, lock_holder
 
 
 @dataclass
@@ -171,6 +171,101 @@ def run_ray(specs: list[RunSpec], address: str | None, cpus_per_run: float = 1.0
 def _line(i: int, n: int, r: dict) -> str:
     ret = f", final return {r['final_return_mean']:.1f}" if "final_return_mean" in r else ""
     return f"[{i}/{n}] {r['status']}{' (resumed)' if r.get('resumed') else ''}: {r['out']} ({r['seconds']:.0f} s{ret})"
+
+
+def _last_row(csv_path: Path) -> dict:
+    """The header and the last row of a metrics.csv, read from its two ends (it grows to many MB)."""
+    try:
+        with open(csv_path, "rb") as f:
+            header = f.readline().decode().strip().split(",")
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 65536))
+            lines = [ln for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return {}
+    if len(lines) < 2 or lines[-1].split(",") == header:
+        return {}
+    return dict(zip(header, lines[-1].split(",")))
+
+
+def _number(text) -> float | None:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        return None
+    return v if v == v else None  # NaN: nothing measured
+
+
+def run_progress(spec: RunSpec, folder: Path) -> dict:
+    """Where one run folder stands, read from its files only (nothing is locked or started):
+    done (summary.json), running (a live process holds its lock), stopped (a checkpoint, no
+    writer) or new; its agent steps and rate from the last row of metrics.csv."""
+    seed = int(folder.name.removeprefix("seed")) if spec.seeds else spec.seed
+    row = {"algo": spec.algo, "task": spec.task, "seed": seed, "out": str(folder), "timesteps": spec.timesteps}
+    if (folder / "summary.json").exists():
+        s = read_json(folder / "summary.json")
+        return {**row, "state": "done", "agent_steps": s.get("agent_steps", spec.timesteps),
+                "steps_per_s": s.get("agent_steps_per_s"), "paper_metric": s.get("paper_return_last1pct"),
+                "final_return": s.get("final_return_mean")}
+    last = _last_row(folder / "metrics.csv")
+    h = lock_holder(folder)
+    if h is not None:
+        state = "running" if h["checked"] else f"held on host {h.get('host')}"
+    else:
+        state = "stopped" if (folder / "checkpoint.pt").exists() else "new"
+    steps = int(_number(last.get("agent_steps")) or 0) if state != "new" else 0
+    return {**row, "state": state, "agent_steps": steps, "steps_per_s": _number(last.get("steps_per_s")),
+            "paper_metric": _number(last.get("paper_return")), "final_return": None}
+
+
+def progress(specs: list[RunSpec]) -> list[dict]:
+    """One row per run folder of the plan, with hours left: at the run's own rate, else at the median
+    rate of the plan's other runs of its method and task, else of its method ("rate_from")."""
+    rows = [run_progress(spec, d) for spec in specs for d in spec.run_dirs()]
+
+    def median_rate(keep) -> float | None:
+        rates = sorted(r["steps_per_s"] for r in rows if keep(r) and r["steps_per_s"])
+        return rates[len(rates) // 2] if rates else None
+
+    for r in rows:
+        left = max(0, r["timesteps"] - r["agent_steps"]) if r["state"] != "done" else 0
+        rate, source = r["steps_per_s"], "own"
+        if left and not rate:
+            rate, source = median_rate(lambda o: (o["algo"], o["task"]) == (r["algo"], r["task"])), "method and task"
+            if not rate:
+                rate, source = median_rate(lambda o: o["algo"] == r["algo"]), "method"
+        r["hours_left"] = left / rate / 3600 if left and rate else (0.0 if not left else None)
+        r["rate_from"] = source if left and rate else None
+    return rows
+
+
+def format_progress(rows: list[dict]) -> str:
+    """A table of ``progress``'s rows and a total line. "paper return": a finished run's paper metric
+    (its last 1%), an unfinished one's last logged figure; "final": the final evaluation's mean."""
+    def fmt(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    head = f"{'method':<10} {'task':<26} {'seed':>4}  {'state':<9} {'agent steps':>19} {'steps/s':>8} " \
+           f"{'hours left':>10}  {'paper return':>12} {'final':>8}"
+    lines = [head]
+    for r in rows:
+        steps = f"{r['agent_steps'] / 1e6:.2f}M / {r['timesteps'] / 1e6:.2f}M"
+        hours = fmt(r["hours_left"], ".1f") + ("*" if r["rate_from"] not in (None, "own") else "")
+        lines.append(f"{r['algo']:<10} {r['task']:<26} {r['seed']:>4}  {r['state']:<9} {steps:>19} "
+                     f"{fmt(r['steps_per_s'], '.0f'):>8} {hours:>10}  {fmt(r['paper_metric'], '.0f'):>12} "
+                     f"{fmt(r['final_return'], '.0f'):>8}")
+    order = ["done", "running", "stopped", "new"]
+    states = {k: sum(r["state"] == k for r in rows) for k in order + sorted({r["state"] for r in rows} - set(order))}
+    done_steps = sum(min(r["agent_steps"], r["timesteps"]) for r in rows)
+    all_steps = sum(r["timesteps"] for r in rows)
+    known = [r["hours_left"] for r in rows if r["hours_left"] is not None]
+    unknown = sum(r["hours_left"] is None for r in rows)
+    lines.append(f"{len(rows)} runs: " + ", ".join(f"{n} {k}" for k, n in states.items() if n)
+                 + f"; {done_steps / 1e6:.1f}M of {all_steps / 1e6:.1f}M agent steps ({100 * done_steps / max(all_steps, 1):.0f}%)"
+                 + f"; {sum(known):.1f} run-hours left at the rates measured"
+                 + (f", {unknown} runs with no rate to go by" if unknown else "")
+                 + ("; * = another run's rate" if any(r["rate_from"] not in (None, "own") for r in rows) else ""))
+    return "\n".join(lines)
 
 
 def sweep(specs: list[RunSpec], out: str | Path, backend: str = "local", workers: int = 2, address: str | None = None,

@@ -51,6 +51,20 @@ def _describe(h: dict) -> str:
             f" (command: {h.get('command', '?')})")
 
 
+def lock_holder(folder: str | Path) -> dict | None:
+    """The details of the process that holds ``folder``'s lock, or None when no live process does.
+
+    Reads the details only: taking the lock, even for a moment, could turn away a writer that
+    starts just then. A released lock has no details, a killed holder's PID is gone; a holder on
+    another machine cannot be checked from here and is returned with ``"checked": False``."""
+    h = _holder(Path(folder) / LOCK_NAME)
+    if not isinstance(h.get("pid"), int):
+        return None
+    if h.get("host") != socket.gethostname():
+        return {**h, "checked": False}
+    return {**h, "checked": True} if _alive(h["pid"]) else None
+
+
 class FolderLock:
     """``with FolderLock(folder):`` or ``lock.acquire()`` ... ``lock.release()``.
 
