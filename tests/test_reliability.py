@@ -284,6 +284,19 @@ def test_sweep_status_reads_each_run_and_starts_nothing(tmp_path, capsys):
     assert not run["bmil", 2].exists() and not run["gail", 2].exists() and not (tmp_path / "sweep.json").exists()
 
 
+def test_sweep_status_reads_the_plan_from_the_manifest_and_names_what_is_missing(tmp_path, capsys):
+    assert main(["sweep", "--out", str(tmp_path), "--status"]) == 2
+    assert "holds no sweep.json (no sweep has run there): name the plan with --algos" in capsys.readouterr().err
+    assert main(["sweep", "--algos", "bmil", "--out", str(tmp_path)]) == 2
+    assert "bmil sweep needs --tasks, --timesteps" in capsys.readouterr().err
+    specs = plan(["gail"], [f"{TASK}-P"], [3, 4], 2_000, tmp_path)
+    (tmp_path / "sweep.json").write_text(json.dumps({"runs": [dataclasses.asdict(s) for s in specs]}))
+    assert main(["sweep", "--out", str(tmp_path), "--status"]) in (0, None)
+    lines = capsys.readouterr().out.splitlines()
+    assert [ln.split()[2:4] for ln in lines[1:3]] == [["3", "new"], ["4", "new"]]
+    assert lines[-1].startswith("2 runs: 2 new; 0.0M of 0.0M agent steps") and "2 runs with no rate to go by" in lines[-1]
+
+
 KILLED_WRITER = """
 import sys, time
 from bmil.utils.io import atomic_write

@@ -6,8 +6,15 @@ import json
 
 
 def cmd_sweep(args) -> None:
-    from bmil.experiments.sweep import format_progress, parse_seeds, plan, progress, split_names, sweep
+    from bmil.experiments.sweep import format_progress, parse_seeds, plan, planned, progress, split_names, sweep
 
+    missing = [f"--{k}" for k in ("algos", "tasks", "timesteps") if getattr(args, k) is None]
+    if args.status and len(missing) == 3:  # the plan of the sweeps that ran into --out
+        print(format_progress(progress(planned(args.out))))
+        return
+    if missing:
+        raise ValueError(f"bmil sweep needs {', '.join(missing)} (only `--out DIR --status` goes without them, "
+                         f"reading the plan from DIR/sweep.json)")
     specs = plan(split_names(args.algos), split_names(args.tasks), parse_seeds(args.seeds), args.timesteps, args.out,
                  args.set, args.eval_episodes, args.demos, population=args.population)
     if args.status:
@@ -131,10 +138,10 @@ def add_commands(sub) -> None:
     s.add_argument("--results", default="results")
     s.set_defaults(func=cmd_publish)
     s = sub.add_parser("sweep", help="run a grid of algorithms x tasks x seeds, locally or on Ray (resumable)")
-    s.add_argument("--algos", required=True, help="comma-separated presets, e.g. bmil,gail-rf")
-    s.add_argument("--tasks", required=True, help="comma-separated tasks, e.g. Hopper-P,Walker2d-P,Pendulum-v1[0,1]")
+    s.add_argument("--algos", help="comma-separated presets, e.g. bmil,gail-rf (required but with --status)")
+    s.add_argument("--tasks", help="comma-separated tasks, e.g. Hopper-P,Walker2d-P,Pendulum-v1[0,1] (required but with --status)")
     s.add_argument("--seeds", default="0", help="e.g. 0-4 or 0,2,3")
-    s.add_argument("--timesteps", type=int, required=True, help="agent steps per run")
+    s.add_argument("--timesteps", type=int, help="agent steps per run (required but with --status)")
     s.add_argument("--out", required=True)
     s.add_argument("--workers", type=int, default=2, help="runs at a time (local), or CPUs of a local Ray instance")
     s.add_argument("--backend", choices=["local", "ray"], default="local")
@@ -149,8 +156,9 @@ def add_commands(sub) -> None:
                    help="what a sweep always does: finished runs are skipped, the others resume from their "
                         "checkpoints (accepted as `bmil train --resume` is)")
     s.add_argument("--status", action="store_true",
-                   help="print where each run of the grid stands (done, running, stopped, new; agent steps, rate, "
-                        "hours left) from its files, and start nothing; safe beside a running sweep")
+                   help="print where each run of the plan stands (done, running, stopped, new; agent steps, rate, "
+                        "hours left) from its files, and start nothing; safe beside a running sweep. Without "
+                        "--algos, --tasks and --timesteps: the runs the sweeps into --out planned (its sweep.json)")
     s.set_defaults(func=cmd_sweep)
     s = sub.add_parser("report", help="Markdown report with tables, learning curves and aggregates")
     s.add_argument("runs", nargs="+", help="run or sweep folders")

@@ -103,6 +103,15 @@ def plan(algos: list[str], tasks: list[str], seeds: list[int], timesteps: int, o
                     demos) for t in tasks for a in algos for s in seeds]
 
 
+def planned(out: str | Path) -> list[RunSpec]:
+    """The runs that sweeps into ``out`` planned, from its manifest (sweep.json)."""
+    path = Path(out) / "sweep.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{out} holds no sweep.json (no sweep has run there): name the plan with "
+                                f"--algos, --tasks and --timesteps")
+    return [RunSpec(**r) for r in read_json(path).get("runs", [])]
+
+
 def run_one(spec_dict: dict) -> dict:
     """Run (or resume) one training run in a subprocess; never raises."""
     spec = RunSpec(**spec_dict)
