@@ -5,6 +5,8 @@
 #
 #   OUT=~/bmil-runs/paper-grid WORKERS=1 bash docs/results/paper-grid.sh
 #
+# Where it stands (reads the run folders only; safe while it runs):
+#   bmil sweep --algos bmil,gail-rf,gail,gail-stack,gail-rr --tasks $TASKS --seeds 0-2 --timesteps 7500000 --out $OUT --status
 # Publish each finished run (compact: summary, config, gzipped metrics, acting networks):
 #   for d in $OUT/*/*/seed*; do [ -f $d/summary.json ] && bmil publish $d --results results/paper-grid; done
 # Then the tables, from what is committed:
