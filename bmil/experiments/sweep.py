@@ -269,11 +269,15 @@ def format_progress(rows: list[dict]) -> str:
     all_steps = sum(r["timesteps"] for r in rows)
     known = [r["hours_left"] for r in rows if r["hours_left"] is not None]
     unknown = sum(r["hours_left"] is None for r in rows)
-    lines.append(f"{len(rows)} runs: " + ", ".join(f"{n} {k}" for k, n in states.items() if n)
-                 + f"; {done_steps / 1e6:.1f}M of {all_steps / 1e6:.1f}M agent steps ({100 * done_steps / max(all_steps, 1):.0f}%)"
-                 + f"; {sum(known):.1f} run-hours left at the rates measured"
-                 + (f", {unknown} runs with no rate to go by" if unknown else "")
-                 + ("; * = another run's rate" if any(r["rate_from"] not in (None, "own") for r in rows) else ""))
+    counts = ", ".join(f"{n} {k}" for k, n in states.items() if n)
+    share = 100 * done_steps / max(all_steps, 1)
+    total = (f"{len(rows)} run{'s' if len(rows) != 1 else ''}: {counts}; {done_steps / 1e6:.1f}M of "
+             f"{all_steps / 1e6:.1f}M agent steps ({share:.0f}%); {sum(known):.1f} run-hours left at the rates measured")
+    if unknown:
+        total += f", {unknown} run{'s' if unknown != 1 else ''} with no rate to go by"
+    if any(r["rate_from"] not in (None, "own") for r in rows):
+        total += "; * = another run's rate"
+    lines.append(total)
     return "\n".join(lines)
 
 
