@@ -7,8 +7,11 @@ import torch
 
 import bmil.algos.update as U
 from bmil.algos import losses as L
+from bmil.algos.carry import BeliefCarry
 from bmil.algos.collector import AgentCollector
+from bmil.algos.config import ConfigError
 from bmil.algos.normalizer import ObsNormalizer
+from bmil.algos.population import Population
 from bmil.algos.presets import make_config, override
 from bmil.algos.sources import ExpertSource
 from bmil.algos.streams import EpisodeStreams
@@ -119,6 +122,103 @@ def test_tbptt_history_lengths(tmp_path, mode, want):
         agent.append(len(tr.collector.carry.hist))
         expert.append(len(tr.expert.carry.hist))
     assert agent == want and expert == want
+
+
+class LinearBelief(torch.nn.Module):
+    """h_{t+1} = h_t W^T + x_t: the gradients of a kept graph can be written down by hand."""
+
+    def __init__(self, W):
+        super().__init__()
+        self.W = torch.nn.Parameter(W.clone())
+
+    def initial_state(self, B, device=None):
+        return torch.zeros(B, self.W.shape[0], dtype=self.W.dtype)
+
+    def unroll(self, obs, prev_act, h, first):
+        out = []
+        for t in range(obs.shape[0]):
+            h = h @ self.W.T + obs[t]
+            out.append(h)
+        return torch.stack(out), h
+
+
+def _two_windows(kept: bool):
+    """Window 1, an in-place weight change (as an optimizer step), window 2; the gradient of window 2's sum."""
+    g = torch.Generator().manual_seed(0)
+    W0, W1 = torch.randn(3, 3, generator=g, dtype=torch.float64), torch.randn(3, 3, generator=g, dtype=torch.float64)
+    x1, x2 = torch.randn(1, 2, 3, generator=g, dtype=torch.float64), torch.randn(1, 2, 3, generator=g, dtype=torch.float64)
+    h0 = torch.randn(2, 3, generator=g, dtype=torch.float64)
+    belief = LinearBelief(W0)
+    carry = BeliefCarry(belief, 2, 10, kept=kept)
+    carry.state = h0
+    none = torch.zeros(1, 2)
+    b1 = carry.unroll(x1, none, none)
+    b1.sum().backward(retain_graph=kept)
+    with torch.no_grad():
+        belief.W.copy_(W1)
+    belief.W.grad = None
+    carry.unroll(x2, none, none).sum().backward(retain_graph=kept)
+    return belief.W.grad, (W0, W1, x1, h0)
+
+
+def test_kept_graph_runs_backward_with_the_current_weights_and_the_activations_of_then():
+    grad, (W0, W1, x1, h0) = _two_windows(kept=True)
+    ones = torch.ones(2, 3, dtype=torch.float64)
+    h1_then = h0 @ W0.T + x1[0]  # window 1's activation, saved under the old weights
+    # L = sum(h1 W^T + x2): dL/dW = ones^T h1 (saved), dL/dh1 = ones W (the current W), into window 1: g1^T h0
+    want = ones.T @ h1_then + (ones @ W1).T @ h0
+    assert torch.allclose(grad, want, rtol=1e-10, atol=1e-12)
+    rerun, _ = _two_windows(kept=False)  # the exact gradient of the current model re-runs window 1 with W1
+    h1_now = h0 @ W1.T + x1[0]
+    assert torch.allclose(rerun, ones.T @ h1_now + (ones @ W1).T @ h0, rtol=1e-10, atol=1e-12)
+    assert not torch.allclose(grad, rerun, rtol=1e-3)
+
+
+def test_kept_graph_is_rerun_while_the_weights_stand_still(tmp_path):
+    """Without a weight change the two are one function: the same gradients over a sawtooth's windows."""
+    grads = {}
+    for graph in ("rerun", "kept"):
+        tr = trainer(tmp_path / graph, **{"rollout.tbptt_graph": graph})
+        carry, belief = tr.collector.carry, tr.model.belief
+        g = torch.Generator().manual_seed(1)
+        state0 = carry.state
+        for k in range(3):
+            obs = torch.randn(5, 4, tr.collector.obs_dim, generator=g)
+            act = torch.randn(5, 4, tr.collector.act_dim, generator=g)
+            first = torch.zeros(5, 4)
+            belief.zero_grad(set_to_none=True)
+            carry.unroll(obs, act, first).pow(2).mean().backward(retain_graph=graph == "kept")
+        grads[graph] = [p.grad.clone() for p in belief.parameters()]
+        assert not torch.equal(state0, tr.collector.carry.state.detach())  # the carry moved on
+    for a, b in zip(grads["rerun"], grads["kept"]):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_kept_graph_lives_until_the_cut_and_a_checkpoint_holds_no_graph(tmp_path):
+    tr = trainer(tmp_path, **{"rollout.tbptt_graph": "kept", "rollout.tbptt_updates": 3})
+    attached = []
+    for _ in range(6):
+        tr.update()
+        attached.append(tr.collector.carry.state.grad_fn is not None and tr.expert.carry.state.grad_fn is not None)
+        assert len(tr.collector.carry.hist) == 0  # nothing is stored to re-run
+    # update 3 and 6 were followed by no cut yet: the cut comes before the next update's unroll
+    assert attached == [True] * 6
+    tr.cut_if_due()  # at update 6, a multiple of 3
+    assert tr.collector.carry.state.grad_fn is None and tr.expert.carry.state.grad_fn is None
+    for _ in range(2):
+        tr.update()
+    assert tr.collector.carry.state_dict()["state"].grad_fn is None
+
+
+def test_kept_graph_needs_the_sawtooth_and_no_population(tmp_path):
+    cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
+    with pytest.raises(ConfigError, match="rollout.tbptt_graph='kept' keeps the graph back to the last cut, which "
+                                          "only the sawtooth makes"):
+        override(cfg, ["rollout.tbptt=sliding", "rollout.tbptt_graph=kept"])
+    cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
+    override(cfg, ["rollout.tbptt_graph=kept"])
+    with pytest.raises(ConfigError, match="population training re-runs the stored windows"):
+        Population(cfg, [0, 1], [tmp_path / "a", tmp_path / "b"])
 
 
 # ---------------------------------------------------------------- expert partitions

@@ -33,8 +33,8 @@ class AgentCollector:
         self.act_low = envs.single_action_space.low
         self.act_high = envs.single_action_space.high
         self.stack = model.cfg.obs_stack
-        self.carry = BeliefCarry(model.belief, self.B, r.tbptt_updates, device)
-        self.disc_carry = BeliefCarry(model.disc_belief, self.B, r.tbptt_updates, device)  # GAIL-RR's own D
+        self.carry = BeliefCarry.for_rollout(model.belief, self.B, r, device)
+        self.disc_carry = BeliefCarry.for_rollout(model.disc_belief, self.B, r, device)  # GAIL-RR's own D
         self.steps = 0  # agent environment steps
         self.episodes_done = 0
         self.episode_returns: deque = deque(maxlen=100)

@@ -141,6 +141,11 @@ class RolloutConfig:
     # current weights over the stored inputs from a detached start state; K = 1 detaches every update.
     tbptt: Literal["sawtooth", "sliding"] = "sawtooth"
     tbptt_updates: int = F(10, ge=1)
+    # What the backward pass runs through on the windows since the last cut. "rerun": the stored inputs
+    # re-run with the current weights (exact gradients of the current model). "kept": the 2018 code
+    # under PyTorch 0.4, whose optimizers wrote p.data: the earlier updates' graph is kept, so it runs
+    # with the current weights and the activations saved under the weights of their time (sawtooth only).
+    tbptt_graph: Literal["rerun", "kept"] = "rerun"
     # Expert stream i draws its demonstrations only from its own share demos[i::num_expert_streams]
     # (the 2018 code); False: every stream draws from all of them.
     expert_partition: bool = True
@@ -393,6 +398,9 @@ def validate(cfg: "TrainConfig") -> "TrainConfig":
     except (RuntimeError, ValueError):
         raise ConfigError(f"run.device: {cfg.run.device!r} is not allowed; it must be a torch device such as "
                           f"'cpu', 'cuda' or 'cuda:1'") from None
+    if cfg.rollout.tbptt_graph == "kept" and cfg.rollout.tbptt != "sawtooth":
+        raise ConfigError("rollout.tbptt_graph='kept' keeps the graph back to the last cut, which only the "
+                          "sawtooth makes: it needs rollout.tbptt='sawtooth' (or rollout.tbptt_graph='rerun')")
     if m.disc_recurrent and m.belief == "none":
         raise ConfigError("model.disc_recurrent=true gives D a belief module of the kind model.belief names; "
                           "it needs model.belief other than 'none'")
@@ -425,6 +433,7 @@ LEGACY = {
     ("rollout", "tbptt"): "sliding",
     ("rollout", "tbptt_updates"): 1,
     ("rollout", "expert_partition"): False,
+    ("rollout", "tbptt_graph"): "rerun",
 }
 
 

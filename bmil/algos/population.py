@@ -69,6 +69,9 @@ class Population:
                               "loss.imitation_disc='pre_update' (the default)")
         if cfg.loss.objective != "gail":
             raise ConfigError("population training runs loss.objective='gail' (cloning needs no population)")
+        if cfg.rollout.tbptt_graph == "kept":
+            raise ConfigError("population training re-runs the stored windows (vmap over the seeds' weights): it "
+                              "needs rollout.tbptt_graph='rerun' (the default)")
         self.cfg = cfg
         self.members = [Trainer(replace(cfg, seed=s), out) for s, out in zip(seeds, outs)]
         for m in self.members:

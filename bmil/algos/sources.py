@@ -18,8 +18,8 @@ class ExpertSource:
         self.demos, self.norm, self.device, self.c = demos, normalizer, device, r.rollout_len
         self.obs_dim = demos[0][0].shape[1]
         self.streams = EpisodeStreams(r.num_expert_streams, rng, partition=r.expert_partition)
-        self.carry = BeliefCarry(model.belief, r.num_expert_streams, r.tbptt_updates, device)
-        self.disc_carry = BeliefCarry(model.disc_belief, r.num_expert_streams, r.tbptt_updates, device)
+        self.carry = BeliefCarry.for_rollout(model.belief, r.num_expert_streams, r, device)
+        self.disc_carry = BeliefCarry.for_rollout(model.disc_belief, r.num_expert_streams, r, device)
         size = model.cfg.obs_stack
         self.obs_stack = ObsStack(r.num_expert_streams, self.obs_dim, size) if size > 1 else None
 
@@ -57,7 +57,7 @@ class ReplaySource:
         self.min_episodes = r.replay_streams
         self.replay = EpisodeReplay(r.replay_episodes)
         self.streams = EpisodeStreams(r.replay_streams, rng)
-        self.carry = BeliefCarry(model.belief, r.replay_streams, r.tbptt_updates, device)
+        self.carry = BeliefCarry.for_rollout(model.belief, r.replay_streams, r, device)
 
     def ready(self) -> bool:
         return len(self.replay) >= self.min_episodes

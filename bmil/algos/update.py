@@ -8,7 +8,7 @@ from torch import nn
 from torch.func import functional_call
 
 from bmil.algos import losses as L
-from bmil.algos.carry import BeliefCarry
+from bmil.algos.carry import BeliefCarry, kept_unroll
 from bmil.nets.model import BMILModel
 
 
@@ -28,6 +28,9 @@ class Losses(nn.Module):
         self.cfg, self.model = cfg, model
         self.horizons = cfg.model.horizons() if model.reg is not None else []
         self.count_masked = cfg.loss.reg_mask_mean == "all"
+
+    def _unroll(self, belief, args):
+        return kept_unroll(belief, *args) if self.cfg.rollout.tbptt_graph == "kept" else belief.unroll(*args)
 
     def forward(self, inp: dict, kind: str = "onpolicy"):
         """For a population's vmap: ``kind="onpolicy"``, everything of :meth:`beliefs`,
@@ -58,12 +61,12 @@ class Losses(nn.Module):
         model, c = self.model, self.cfg.rollout.rollout_len
         b = s_end = db = ds_end = None
         if model.belief is not None:
-            b, s_end = model.belief.unroll(*inp["unroll"])
+            b, s_end = self._unroll(model.belief, inp["unroll"])
             b = b[-c:]
         else:
             b = inp["both"]["obs"][..., :0]
         if model.disc_belief is not None:
-            db, ds_end = model.disc_belief.unroll(*inp["disc_unroll"])
+            db, ds_end = self._unroll(model.disc_belief, inp["disc_unroll"])
             db = db[-c:]
         return b, db, s_end, ds_end
 
@@ -142,7 +145,7 @@ class Losses(nn.Module):
         staged unroll inputs (``inp["unroll"]``) and the batch's windows (``inp["batch"]``)."""
         model, lc = self.model, self.cfg.loss
         bt, c = inp["batch"], self.cfg.rollout.rollout_len
-        b, s_end = model.belief.unroll(*inp["unroll"])
+        b, s_end = self._unroll(model.belief, inp["unroll"])
         b = b[-c:].reshape(-1, model.cfg.belief_dim)
         tf, total, stats = self._reg_target(), 0.0, {}
         for n in self.horizons:
@@ -182,6 +185,8 @@ class Updater:
         self.model_opt = torch.optim.RMSprop(self.model_params, lr=o.lr, alpha=o.alpha, eps=o.eps, foreach=True)
         self.disc_opt = torch.optim.RMSprop(self.disc_params, lr=o.disc_lr, alpha=o.alpha, eps=o.eps, foreach=True)
         self.horizons = self.losses.horizons
+        # rollout.tbptt_graph="kept": later updates run backward through this one's belief graph again
+        self.retain = cfg.rollout.tbptt_graph == "kept"
 
     def autocast(self):
         """The learning steps' forward passes in bfloat16 when run.precision="bf16" (no-op otherwise)."""
@@ -245,7 +250,7 @@ class Updater:
         with self.autocast():
             d_bce, reward, stats = self.losses.discriminator(b, db, inp)
         self.disc_opt.zero_grad(set_to_none=True)
-        (self.cfg.loss.disc_coef * d_bce).backward()
+        (self.cfg.loss.disc_coef * d_bce).backward(retain_graph=self.retain)
         if self.cfg.loss.imitation_disc == "post_update":  # D steps before L^IM reads it (unclipped)
             self.disc_opt.step()
         return as_floats(stats), reward
@@ -257,7 +262,7 @@ class Updater:
         stats = as_floats(stats)
         self._check_finite(total, stats, "in the on-policy update")
         self.model_opt.zero_grad(set_to_none=True)
-        total.backward()
+        total.backward(retain_graph=self.retain)
         stats["grad_norm"] = self._clip(self._clipped_params())
         self.model_opt.step()
         if self.cfg.loss.imitation_disc == "pre_update":
@@ -274,7 +279,7 @@ class Updater:
         stats = as_floats(stats)
         self._check_finite(total, stats, "in the off-policy update")
         self.model_opt.zero_grad(set_to_none=True)
-        total.backward()
+        total.backward(retain_graph=self.retain)
         stats["grad_norm_replay"] = self._clip(self._clipped_params())
         self.model_opt.step()
         return stats
@@ -290,7 +295,7 @@ class Updater:
         loss = -model.actor.log_prob(model.features(b, ex["obs_in"], False), ex["act"]).mean()
         self._check_finite(loss, {"bc_loss": loss.item()}, "in the cloning update")
         self.model_opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward(retain_graph=self.retain)
         gn = self._clip(self.model_params)
         self.model_opt.step()
         return {"bc_loss": loss.item(), "grad_norm": gn, "disc_acc_agent": float("nan"),

@@ -16,6 +16,8 @@
 #   model-clip:   the joint clip alone set back;  no-sawtooth: the sawtooth alone set back.
 # Stage 3: no-sawtooth, seed 1 (the grid's seed 1 collapsed as seed 0 did), in a folder of its own
 # (a sweep locks its folder, so it can run beside stage 2).
+# Stage 4: kept-graph, seeds 0 and 1: the sawtooth as the 2018 code ran it under PyTorch 0.4
+#   (rollout.tbptt_graph=kept: backward through the kept graph, current weights, activations of then).
 # About 0.8 core-hours per run at full length (2700 agent steps/s on one core). Resumable.
 #
 #   OUT=~/bmil-runs/gail-rf-idp STAGE=2 bash docs/results/gail-rf-idp.sh
@@ -27,6 +29,10 @@ OUT=${OUT:-$HOME/bmil-runs/gail-rf-idp}
 STAGE=${STAGE:-1}
 S=(--algos gail-rf --tasks InvertedDoublePendulum-P --timesteps 7500000 --workers 1 --set rollout.env_backend=auto
    --resume)
+if [ "$STAGE" = 4 ]; then
+  bmil sweep "${S[@]}" --seeds 0,1 --workers 2 --out "$OUT/kept-graph" --set rollout.tbptt_graph=kept
+  exit
+fi
 if [ "$STAGE" = 3 ]; then
   S+=(--seeds 1)
   bmil sweep "${S[@]}" --out "$OUT/no-sawtooth-seed1" --set rollout.tbptt=sliding --set rollout.tbptt_updates=1
