@@ -11,7 +11,6 @@ from bmil.algos.carry import BeliefCarry
 from bmil.algos.collector import AgentCollector
 from bmil.algos.config import ConfigError
 from bmil.algos.normalizer import ObsNormalizer
-from bmil.algos.population import Population
 from bmil.algos.presets import make_config, override
 from bmil.algos.sources import ExpertSource
 from bmil.algos.streams import EpisodeStreams
@@ -210,15 +209,11 @@ def test_kept_graph_lives_until_the_cut_and_a_checkpoint_holds_no_graph(tmp_path
     assert tr.collector.carry.state_dict()["state"].grad_fn is None
 
 
-def test_kept_graph_needs_the_sawtooth_and_no_population(tmp_path):
+def test_kept_graph_needs_the_sawtooth():
     cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
     with pytest.raises(ConfigError, match="rollout.tbptt_graph='kept' keeps the graph back to the last cut, which "
                                           "only the sawtooth makes"):
         override(cfg, ["rollout.tbptt=sliding", "rollout.tbptt_graph=kept"])
-    cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
-    override(cfg, ["rollout.tbptt_graph=kept"])
-    with pytest.raises(ConfigError, match="population training re-runs the stored windows"):
-        Population(cfg, [0, 1], [tmp_path / "a", tmp_path / "b"])
 
 
 # ---------------------------------------------------------------- expert partitions

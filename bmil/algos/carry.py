@@ -36,9 +36,14 @@ class _Unroll(nn.Module):
         return self.belief.unroll(*args)
 
 
+def untracked(p: torch.Tensor) -> torch.Tensor:
+    """``p``'s storage past autograd's version check; the gradient still reaches ``p``."""
+    return _Untracked.apply(p)
+
+
 def kept_unroll(belief, *args):
     """``belief.unroll(*args)`` with the weights untracked (rollout.tbptt_graph="kept")."""
-    weights = {f"belief.{n}": _Untracked.apply(p) for n, p in belief.named_parameters()}
+    weights = {f"belief.{n}": untracked(p) for n, p in belief.named_parameters()}
     return functional_call(_Unroll(belief), weights, args)
 
 

@@ -9,6 +9,9 @@ the losses of all seeds are one ``torch.func.vmap`` of :class:`~bmil.algos.updat
 them, one backward pass gives every seed its own gradient, each seed's gradient norm is clipped
 on its own, and one RMSprop over the stacked tensors is N RMSprops (the update is elementwise).
 The members' models are views into the stacked parameters, so they act with the current weights.
+With rollout.tbptt_graph="kept" the beliefs' stacked weights enter vmap untracked and the graph is
+kept to each cut, as in a single run. The replay steps start when every member's replay is ready
+(a single run starts its own as soon as it is: a few updates apart at the start of a run).
 
 A seed whose loss turns non-finite stops (its last checkpoint is kept); the others go on.
 Checkpoints are the members' own: a population resumes when every member resumes, and a
@@ -26,7 +29,7 @@ from pathlib import Path
 import torch
 from torch.func import functional_call, stack_module_state, vmap
 
-from bmil.algos.carry import BeliefCarry
+from bmil.algos.carry import BeliefCarry, untracked
 from bmil.algos.config import ConfigError, TrainConfig
 from bmil.algos.trainer import Trainer, _StopOnSignal
 from bmil.algos.update import Losses, NonFiniteError
@@ -69,9 +72,6 @@ class Population:
                               "loss.imitation_disc='pre_update' (the default)")
         if cfg.loss.objective != "gail":
             raise ConfigError("population training runs loss.objective='gail' (cloning needs no population)")
-        if cfg.rollout.tbptt_graph == "kept":
-            raise ConfigError("population training re-runs the stored windows (vmap over the seeds' weights): it "
-                              "needs rollout.tbptt_graph='rerun' (the default)")
         self.cfg = cfg
         self.members = [Trainer(replace(cfg, seed=s), out) for s, out in zip(seeds, outs)]
         for m in self.members:
@@ -80,8 +80,12 @@ class Population:
         for belief in (template.belief, template.disc_belief):
             if belief is not None and hasattr(belief, "fused"):
                 belief.fused = False
-        self.losses = Losses(cfg, template)
+        self.losses = Losses(cfg, template, untrack=False)
         self.names = [n for n, _ in template.named_parameters()]
+        # rollout.tbptt_graph="kept": the beliefs' stacked weights enter vmap untracked (as kept_unroll does
+        # for one run), and every backward pass keeps the graph for the later updates of the sawtooth
+        self.retain = cfg.rollout.tbptt_graph == "kept"
+        self.untracked = {n for n in self.names if n.split(".")[0] in ("belief", "disc_belief")} if self.retain else set()
         disc = {id(p) for p in template.disc_parameters()}
         self.disc_names = [n for n, p in template.named_parameters() if id(p) in disc]
         self.model_names = [n for n in self.names if n not in set(self.disc_names)]
@@ -101,6 +105,10 @@ class Population:
                                              eps=o.eps, foreach=True)
         self.disc_opt = torch.optim.RMSprop([self.params[n] for n in self.disc_names], lr=o.disc_lr, alpha=o.alpha,
                                             eps=o.eps, foreach=True)
+        if self.retain:  # a kept graph leads to the old stacked tensors: each member starts a new history here
+            for m in ms:
+                for carry in m.carries:
+                    carry.cut()
         for opt, own in ((self.model_opt, lambda m: m.updater.model_opt), (self.disc_opt, lambda m: m.updater.disc_opt)):
             states = [own(m).state_dict()["state"] for m in ms]
             if not states[0]:
@@ -127,12 +135,13 @@ class Population:
 
     def _vmapped(self, kind: str):
         """``Losses`` of every seed at once: vmap over the stacked parameters and inputs."""
-        losses = self.losses
+        losses, untracked_names = self.losses, self.untracked
 
         def one(params, inp):
             return functional_call(losses, {f"model.{n}": v for n, v in params.items()}, (inp,), {"kind": kind})
 
         def cast(params, inp):
+            params = {n: untracked(p) if n in untracked_names else p for n, p in params.items()}
             with torch.autocast(self.params[self.names[0]].device.type, dtype=torch.bfloat16,
                                 enabled=self.cfg.run.precision == "bf16"):
                 return vmap(one, randomness="error")(params, inp)
@@ -167,7 +176,7 @@ class Population:
         bad = self._nonfinite(out["disc_loss"] + out["model_loss"])
         for opt in (self.model_opt, self.disc_opt):
             opt.zero_grad(set_to_none=True)
-        (lc.disc_coef * out["disc_loss"].sum() + out["model_loss"].sum()).backward()
+        (lc.disc_coef * out["disc_loss"].sum() + out["model_loss"].sum()).backward(retain_graph=self.retain)
         clipped = [self.params[n] for n in (self.names if lc.grad_clip == "joint" else self.model_names)]
         norms = seed_clip_([p.grad for p in clipped if p.grad is not None], lc.max_grad_norm)
         self._zero_rows(bad)
@@ -201,7 +210,7 @@ class Population:
         total, st, s_end = self._vmapped("replay")(self.params, _stack(inputs))
         bad |= self._nonfinite(total)
         self.model_opt.zero_grad(set_to_none=True)
-        total.sum().backward()
+        total.sum().backward(retain_graph=self.retain)
         lc = self.cfg.loss
         # joint: D's gradients of this iteration are in the norm too, as in the single-seed step
         clipped = [self.params[n] for n in (self.names if lc.grad_clip == "joint" else self.model_names)]

@@ -23,14 +23,17 @@ class Losses(nn.Module):
     functions for N seeds at once (``torch.func.functional_call`` + ``vmap`` over stacked
     parameters). Statistics are returned as tensors."""
 
-    def __init__(self, cfg, model: BMILModel):
+    def __init__(self, cfg, model: BMILModel, untrack: bool = True):
         super().__init__()
         self.cfg, self.model = cfg, model
         self.horizons = cfg.model.horizons() if model.reg is not None else []
         self.count_masked = cfg.loss.reg_mask_mean == "all"
+        # rollout.tbptt_graph="kept": the belief's weights enter each unroll untracked (kept_unroll). A
+        # population untracks its stacked weights itself, outside vmap (untrack=False).
+        self.kept = cfg.rollout.tbptt_graph == "kept" and untrack
 
     def _unroll(self, belief, args):
-        return kept_unroll(belief, *args) if self.cfg.rollout.tbptt_graph == "kept" else belief.unroll(*args)
+        return kept_unroll(belief, *args) if self.kept else belief.unroll(*args)
 
     def forward(self, inp: dict, kind: str = "onpolicy"):
         """For a population's vmap: ``kind="onpolicy"``, everything of :meth:`beliefs`,
