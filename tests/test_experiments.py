@@ -161,7 +161,8 @@ def test_runs_with_other_settings_are_not_pooled(tmp_path):
     from bmil.experiments.report import _configs, collect
 
     for name, sets in (("default", {}), ("envpool", {"rollout": {"env_backend": "envpool"}, "run": {"threads": 2}}),
-                       ("sliding", {"rollout": {"tbptt": "sliding"}}), ("sliding2", {"rollout": {"tbptt": "sliding"}})):
+                       ("sliding", {"rollout": {"tbptt": "sliding", "tbptt_updates": 1}}),
+                       ("sliding2", {"rollout": {"tbptt": "sliding", "tbptt_updates": 1}})):
         c = make_config("bmil", "Hopper-P", seed=len(name)).to_dict()
         for sec, fields in sets.items():
             c[sec].update(fields)

@@ -114,7 +114,8 @@ def test_imitation_reads_d_before_or_after_its_step(tmp_path, monkeypatch, clip,
 # ---------------------------------------------------------------- truncated BPTT
 @pytest.mark.parametrize("mode, want", [("sawtooth", [1, 2, 3, 1, 2, 3, 1]), ("sliding", [1, 2, 3, 3, 3, 3, 3])])
 def test_tbptt_history_lengths(tmp_path, mode, want):
-    tr = trainer(tmp_path, **{"rollout.tbptt": mode, "rollout.tbptt_updates": 3})
+    """The windows that rollout.tbptt_graph="rerun" stores and re-runs ("kept" stores none)."""
+    tr = trainer(tmp_path, **{"rollout.tbptt": mode, "rollout.tbptt_updates": 3, "rollout.tbptt_graph": "rerun"})
     agent, expert = [], []
     for _ in want:
         tr.update()
@@ -209,11 +210,17 @@ def test_kept_graph_lives_until_the_cut_and_a_checkpoint_holds_no_graph(tmp_path
     assert tr.collector.carry.state_dict()["state"].grad_fn is None
 
 
-def test_kept_graph_needs_the_sawtooth():
+def test_kept_graph_is_the_sawtooths_and_sliding_windows_need_rerun(tmp_path):
     cfg = make_config("bmil", TASK, 0, progress=False, eval_every=0)
-    with pytest.raises(ConfigError, match="rollout.tbptt_graph='kept' keeps the graph back to the last cut, which "
-                                          "only the sawtooth makes"):
-        override(cfg, ["rollout.tbptt=sliding", "rollout.tbptt_graph=kept"])
+    assert cfg.rollout.tbptt_graph == "kept" and cfg.rollout.keeps_graph  # the 2018 code's, the default
+    with pytest.raises(ConfigError, match="rollout.tbptt='sliding' re-runs the last 10 windows with the current "
+                                          "weights, while rollout.tbptt_graph='kept'"):
+        override(cfg, ["rollout.tbptt=sliding"])
+    # detaching every update is one behaviour under either value: allowed, and no graph is kept
+    tr = trainer(tmp_path, **{"rollout.tbptt": "sliding", "rollout.tbptt_updates": 1})
+    assert not tr.cfg.rollout.keeps_graph and not tr.updater.retain
+    tr.update()
+    assert tr.collector.carry.state.grad_fn is None
 
 
 # ---------------------------------------------------------------- expert partitions

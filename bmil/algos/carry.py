@@ -67,7 +67,7 @@ class BeliefCarry:
     @classmethod
     def for_rollout(cls, belief, B: int, r, device=None) -> "BeliefCarry":
         """A carry as the rollout config ``r`` asks (rollout.tbptt_updates, rollout.tbptt_graph)."""
-        return cls(belief, B, r.tbptt_updates, device, kept=r.tbptt_graph == "kept")
+        return cls(belief, B, r.tbptt_updates, device, kept=r.keeps_graph)
 
     def reset(self) -> None:
         """All streams start new episodes (e.g. after the environments restart)."""

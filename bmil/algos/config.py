@@ -137,15 +137,22 @@ class RolloutConfig:
     offpolicy_updates: int = F(1, ge=0)  # per on-policy update
     # Truncated BPTT over K = tbptt_updates updates. "sawtooth": the belief is detached only when the
     # update counter is a multiple of K, so gradients run back 1 to K windows (the 2018 code, K = 10:
-    # 5 to 50 steps); "sliding": always the last K windows. Either way the GRU is re-run with the
-    # current weights over the stored inputs from a detached start state; K = 1 detaches every update.
+    # 5 to 50 steps); "sliding": always the last K windows, re-run with the current weights over the
+    # stored inputs from a detached start state. K = 1 detaches every update.
     tbptt: Literal["sawtooth", "sliding"] = "sawtooth"
     tbptt_updates: int = F(10, ge=1)
-    # What the backward pass runs through on the windows since the last cut. "rerun": the stored inputs
-    # re-run with the current weights (exact gradients of the current model). "kept": the 2018 code
-    # under PyTorch 0.4, whose optimizers wrote p.data: the earlier updates' graph is kept, so it runs
-    # with the current weights and the activations saved under the weights of their time (sawtooth only).
-    tbptt_graph: Literal["rerun", "kept"] = "rerun"
+    # What the sawtooth's backward pass runs through on the windows since the last cut. "kept": the
+    # 2018 code under PyTorch 0.4, whose optimizers wrote p.data: the earlier updates' graph is kept, so
+    # it runs with the current weights and the activations saved under the weights of their time.
+    # "rerun": the stored inputs re-run with the current weights (exact gradients of the current model;
+    # GAIL-RF fell with it on InvertedDoublePendulum-P, docs/results/gaps.md).
+    tbptt_graph: Literal["kept", "rerun"] = "kept"
+
+    @property
+    def keeps_graph(self) -> bool:
+        """Whether updates run backward through the kept graph of the earlier ones (the sawtooth with
+        tbptt_graph="kept"; "sliding" with K = 1 detaches every update, the same under either value)."""
+        return self.tbptt_graph == "kept" and self.tbptt == "sawtooth"
     # Expert stream i draws its demonstrations only from its own share demos[i::num_expert_streams]
     # (the 2018 code); False: every stream draws from all of them.
     expert_partition: bool = True
@@ -398,9 +405,11 @@ def validate(cfg: "TrainConfig") -> "TrainConfig":
     except (RuntimeError, ValueError):
         raise ConfigError(f"run.device: {cfg.run.device!r} is not allowed; it must be a torch device such as "
                           f"'cpu', 'cuda' or 'cuda:1'") from None
-    if cfg.rollout.tbptt_graph == "kept" and cfg.rollout.tbptt != "sawtooth":
-        raise ConfigError("rollout.tbptt_graph='kept' keeps the graph back to the last cut, which only the "
-                          "sawtooth makes: it needs rollout.tbptt='sawtooth' (or rollout.tbptt_graph='rerun')")
+    r = cfg.rollout
+    if r.tbptt_graph == "kept" and r.tbptt == "sliding" and r.tbptt_updates > 1:
+        raise ConfigError(f"rollout.tbptt='sliding' re-runs the last {r.tbptt_updates} windows with the current "
+                          "weights, while rollout.tbptt_graph='kept' (the default) keeps the sawtooth's graph: set "
+                          "rollout.tbptt_graph='rerun' with it, or rollout.tbptt_updates=1 (detach every update)")
     if m.disc_recurrent and m.belief == "none":
         raise ConfigError("model.disc_recurrent=true gives D a belief module of the kind model.belief names; "
                           "it needs model.belief other than 'none'")

@@ -84,7 +84,7 @@ class Population:
         self.names = [n for n, _ in template.named_parameters()]
         # rollout.tbptt_graph="kept": the beliefs' stacked weights enter vmap untracked (as kept_unroll does
         # for one run), and every backward pass keeps the graph for the later updates of the sawtooth
-        self.retain = cfg.rollout.tbptt_graph == "kept"
+        self.retain = cfg.rollout.keeps_graph
         self.untracked = {n for n in self.names if n.split(".")[0] in ("belief", "disc_belief")} if self.retain else set()
         disc = {id(p) for p in template.disc_parameters()}
         self.disc_names = [n for n, p in template.named_parameters() if id(p) in disc]

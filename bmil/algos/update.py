@@ -30,7 +30,7 @@ class Losses(nn.Module):
         self.count_masked = cfg.loss.reg_mask_mean == "all"
         # rollout.tbptt_graph="kept": the belief's weights enter each unroll untracked (kept_unroll). A
         # population untracks its stacked weights itself, outside vmap (untrack=False).
-        self.kept = cfg.rollout.tbptt_graph == "kept" and untrack
+        self.kept = cfg.rollout.keeps_graph and untrack
 
     def _unroll(self, belief, args):
         return kept_unroll(belief, *args) if self.kept else belief.unroll(*args)
@@ -189,7 +189,7 @@ class Updater:
         self.disc_opt = torch.optim.RMSprop(self.disc_params, lr=o.disc_lr, alpha=o.alpha, eps=o.eps, foreach=True)
         self.horizons = self.losses.horizons
         # rollout.tbptt_graph="kept": later updates run backward through this one's belief graph again
-        self.retain = cfg.rollout.tbptt_graph == "kept"
+        self.retain = cfg.rollout.keeps_graph
 
     def autocast(self):
         """The learning steps' forward passes in bfloat16 when run.precision="bf16" (no-op otherwise)."""
