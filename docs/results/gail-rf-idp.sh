@@ -21,7 +21,7 @@
 # About 0.8 core-hours per run at full length (2700 agent steps/s on one core). Resumable.
 #
 #   OUT=~/bmil-runs/gail-rf-idp STAGE=2 bash docs/results/gail-rf-idp.sh
-#   python -m bmil.experiments.diagnostics --markdown grid=results/paper-grid/gail-rf/InvertedDoublePendulum-P \
+#   python -m bmil.experiments.diagnostics --markdown grid=results/paper-grid-rerun/gail-rf/InvertedDoublePendulum-P \
 #     $(for d in $OUT/*; do echo ${d##*/}=$d/gail-rf/InvertedDoublePendulum-P; done)   # one row per seed
 #   python -m bmil.experiments.diagnostics $OUT/ROW/gail-rf/InvertedDoublePendulum-P/seed0 --windows 250000
 set -euo pipefail
