@@ -42,26 +42,26 @@ def test_each_seed_of_a_population_matches_its_single_seed_run(tmp_path, algo, s
     assert _rel(first[0], first[1]) > 1e-3  # the seeds differ
 
 
-@pytest.mark.parametrize("algo", ["bmil", "gail-rf"])
-def test_a_kept_graph_population_matches_its_single_seed_runs_across_updates(tmp_path, algo):
-    """rollout.tbptt_graph="kept": the later updates run backward through the earlier ones' graph,
-    so seed k's statistics (gradient norms included) follow its single run for several updates; a
-    population that cut the graph each update would differ by the second update's norm. (The replay
-    waits for 32 episodes here: a population starts it when every member can, a run when it can.)"""
-    seeds, sets = [0, 3], ("rollout.tbptt_graph=kept", "rollout.replay_streams=32")
+@pytest.mark.parametrize("algo,graph", [("bmil", "rerun"), ("bmil", "kept"), ("gail-rf", "kept")])
+def test_each_seed_of_a_population_follows_its_single_seed_run_across_updates(tmp_path, algo, graph):
+    """Seed k's statistics follow its single run's for several updates: with the kept graph (later
+    updates run backward through the earlier ones' graph; a population that cut it each update
+    would differ by the second update's norm), and while one seed's replay is ready and the other's
+    not yet (here seed 0's replay starts at the second update, seed 3's at the third)."""
+    seeds, sets = [0, 3], (f"rollout.tbptt_graph={graph}",)
     pop = Population(small(algo, 0, *sets), seeds, population_outs(tmp_path / "pop", seeds))
     singles = [Trainer(small(algo, s, *sets), tmp_path / f"single{s}") for s in seeds]
-    cut = Trainer(small(algo, 0, *sets[1:], "rollout.tbptt_updates=1"), tmp_path / "cut")
+    cut = Trainer(small(algo, 0, "rollout.tbptt_updates=1"), tmp_path / "cut")
     apart = []
     for u in range(4):
         got = pop.update()
         for p, tr in zip(got, singles):
             s = tr.update()
-            assert set(p) == set(s)
+            assert set(p) == set(s), (u, set(p) ^ set(s))
             assert _rel(p, s) < 1e-4, (u, p, s)
         c = cut.update()
         apart.append(abs(got[0]["grad_norm"] - c["grad_norm"]) / c["grad_norm"])
-    assert apart[0] < 1e-4 and max(apart[1:]) > 2e-2, apart  # the kept graph mattered from the second update
+    assert apart[0] < 1e-4 and max(apart[1:]) > 2e-2, apart  # the history since the cut mattered
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")

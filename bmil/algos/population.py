@@ -10,8 +10,7 @@ them, one backward pass gives every seed its own gradient, each seed's gradient 
 on its own, and one RMSprop over the stacked tensors is N RMSprops (the update is elementwise).
 The members' models are views into the stacked parameters, so they act with the current weights.
 With rollout.tbptt_graph="kept" the beliefs' stacked weights enter vmap untracked and the graph is
-kept to each cut, as in a single run. The replay steps start when every member's replay is ready
-(a single run starts its own as soon as it is: a few updates apart at the start of a run).
+kept to each cut, as in a single run. Each member's replay steps start when its own replay is ready.
 
 A seed whose loss turns non-finite stops (its last checkpoint is kept); the others go on.
 Checkpoints are the members' own: a population resumes when every member resumes, and a
@@ -22,7 +21,7 @@ from __future__ import annotations
 
 import copy
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,7 +84,8 @@ class Population:
         # rollout.tbptt_graph="kept": the beliefs' stacked weights enter vmap untracked (as kept_unroll does
         # for one run), and every backward pass keeps the graph for the later updates of the sawtooth
         self.retain = cfg.rollout.keeps_graph
-        self.untracked = {n for n in self.names if n.split(".")[0] in ("belief", "disc_belief")} if self.retain else set()
+        beliefs = ("belief", "disc_belief")
+        self.untracked = {n for n in self.names if n.split(".")[0] in beliefs} if self.retain else set()
         disc = {id(p) for p in template.disc_parameters()}
         self.disc_names = [n for n, p in template.named_parameters() if id(p) in disc]
         self.model_names = [n for n in self.names if n not in set(self.disc_names)]
@@ -190,9 +190,10 @@ class Population:
             if m.model.disc_belief is not None:
                 BeliefCarry.finish_many([m.collector.disc_carry, m.expert.disc_carry],
                                         tree_map(lambda s: s[i], out["disc_state"]))
-        if all(m.replay is not None and m.replay.ready() for m in ms):
+        ready = [m.replay is not None and m.replay.ready() for m in ms]
+        if any(ready):  # each member as its single run: the replay steps start when its own replay is ready
             for _ in range(r.offpolicy_updates):
-                self._replay_step(stats, bad)
+                self._replay_step(stats, bad, ready)
         dt = time.time() - t0  # each member's wall time: its steps/s is its own, the population's is N times it
         for m in ms:
             m.updates += 1
@@ -200,31 +201,63 @@ class Population:
         self._stop(bad, stats)
         return stats
 
-    def _replay_step(self, stats: list[dict], bad: set) -> None:
+    def _replay_step(self, stats: list[dict], bad: set, ready: list[bool]) -> None:
+        """One off-policy step of the members whose replay is ready; the others take none (their
+        gradient rows zero, their optimizer state kept), as their single runs would not."""
         ms = self.members
-        inputs = []
-        for m in ms:
-            bt = m.replay.next_batch()
-            inputs.append({"unroll": self._stage([m.replay.carry], [[bt["obs"]], [bt["prev_act"]], [bt["first"]]]),
-                           "batch": bt})
-        total, st, s_end = self._vmapped("replay")(self.params, _stack(inputs))
-        bad |= self._nonfinite(total)
+        active = [i for i, ok in enumerate(ready) if ok]
+        inputs = {}
+        for i in active:
+            bt = ms[i].replay.next_batch()
+            inputs[i] = {"unroll": self._stage([ms[i].replay.carry], [[bt["obs"]], [bt["prev_act"]], [bt["first"]]]),
+                         "batch": bt}
+        if len(active) == len(ms) and len({inputs[i]["unroll"][0].shape for i in active}) == 1:
+            calls = [(slice(None), active)]
+        else:  # replays that started at other updates hold histories of other lengths until the next cut
+            calls = [(slice(i, i + 1), [i]) for i in active]
+        replay = self._vmapped("replay")
+        total, out = 0.0, {}
+        for rows, members in calls:
+            t, st, s_end = replay({n: p[rows] for n, p in self.params.items()}, _stack([inputs[i] for i in members]))
+            total = total + t.sum()
+            for j, i in enumerate(members):
+                out[i] = (t[j], {k: v[j] for k, v in st.items()}, tree_map(lambda x: x[j], s_end))
+        bad |= {i for i, (t, _, _) in out.items() if not torch.isfinite(t)}
         self.model_opt.zero_grad(set_to_none=True)
-        total.sum().backward(retain_graph=self.retain)
+        total.backward(retain_graph=self.retain)
         lc = self.cfg.loss
         # joint: D's gradients of this iteration are in the norm too, as in the single-seed step
         clipped = [self.params[n] for n in (self.names if lc.grad_clip == "joint" else self.model_names)]
         norms = seed_clip_([p.grad for p in clipped if p.grad is not None], lc.max_grad_norm)
-        self._zero_rows(bad)
-        self.model_opt.step()
-        for i, m in enumerate(ms):
-            stats[i].update({k: float(v[i]) for k, v in st.items()}, grad_norm_replay=float(norms[i]))
-            BeliefCarry.finish_many([m.replay.carry], tree_map(lambda s: s[i], s_end))
+        idle = set(range(len(ms))) - set(active)
+        self._zero_rows(bad | idle)
+        with self._untouched(self.model_opt, idle):
+            self.model_opt.step()
+        for i, (_, st, s_end) in out.items():
+            stats[i].update({k: float(v) for k, v in st.items()}, grad_norm_replay=float(norms[i]))
+            BeliefCarry.finish_many([ms[i].replay.carry], s_end)
+
+    @staticmethod
+    @contextmanager
+    def _untouched(opt, rows: set):
+        """RMSprop's running averages of seeds ``rows`` as they were before the step inside (a zero
+        gradient would still decay them)."""
+        if not rows:
+            yield
+            return
+        idx = torch.tensor(sorted(rows))
+        params = [p for g in opt.param_groups for p in g["params"]]
+        before = {p: opt.state[p]["square_avg"][idx].clone() if "square_avg" in opt.state.get(p, {}) else None
+                  for p in params}
+        yield
+        for p, sq in before.items():
+            if "square_avg" in opt.state.get(p, {}):
+                opt.state[p]["square_avg"][idx] = 0.0 if sq is None else sq
 
     @staticmethod
     def _stage(carries, seqs):
         staged = BeliefCarry.stage_many(carries, *seqs)
-        # every member's histories start together (_catch_up cuts them all) and are cut together after
+        # a member's agent and expert carries start together (_catch_up cuts them all) and are cut together
         assert staged is not None, "population members' belief histories differ in length"
         return staged
 
