@@ -27,8 +27,10 @@
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/gail-rf-idp}
 STAGE=${STAGE:-1}
+# The rows were measured against the grid's defaults of then, the re-run sawtooth (rollout.tbptt_graph="rerun";
+# the default is "kept" since 2026-12-18, which stage 4 sets again, the later --set winning).
 S=(--algos gail-rf --tasks InvertedDoublePendulum-P --timesteps 7500000 --workers 1 --set rollout.env_backend=auto
-   --resume)
+   --resume --set rollout.tbptt_graph=rerun)
 if [ "$STAGE" = 4 ]; then
   bmil sweep "${S[@]}" --seeds 0,1 --workers 2 --out "$OUT/kept-graph" --set rollout.tbptt_graph=kept
   exit
