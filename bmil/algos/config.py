@@ -147,12 +147,6 @@ class RolloutConfig:
     # "rerun": the stored inputs re-run with the current weights (exact gradients of the current model;
     # GAIL-RF fell with it on InvertedDoublePendulum-P, docs/results/gaps.md).
     tbptt_graph: Literal["kept", "rerun"] = "kept"
-
-    @property
-    def keeps_graph(self) -> bool:
-        """Whether updates run backward through the kept graph of the earlier ones (the sawtooth with
-        tbptt_graph="kept"; "sliding" with K = 1 detaches every update, the same under either value)."""
-        return self.tbptt_graph == "kept" and self.tbptt == "sawtooth"
     # Expert stream i draws its demonstrations only from its own share demos[i::num_expert_streams]
     # (the 2018 code); False: every stream draws from all of them.
     expert_partition: bool = True
@@ -161,6 +155,12 @@ class RolloutConfig:
     # EnvPool dynamics match Gymnasium's, TaskSpec.envpool) or "auto" (EnvPool where it matches).
     # Evaluation always runs on Gymnasium.
     env_backend: Literal["gymnasium", "envpool", "auto"] = "gymnasium"
+
+    @property
+    def keeps_graph(self) -> bool:
+        """Whether updates run backward through the kept graph of the earlier ones (the sawtooth with
+        tbptt_graph="kept"; "sliding" with K = 1 detaches every update, the same under either value)."""
+        return self.tbptt_graph == "kept" and self.tbptt == "sawtooth"
 
 
 @dataclass

@@ -141,7 +141,8 @@ class Population:
             return functional_call(losses, {f"model.{n}": v for n, v in params.items()}, (inp,), {"kind": kind})
 
         def cast(params, inp):
-            params = {n: untracked(p) if n in untracked_names else p for n, p in params.items()}
+            if untracked_names:
+                params = {n: untracked(p) if n in untracked_names else p for n, p in params.items()}
             with torch.autocast(self.params[self.names[0]].device.type, dtype=torch.bfloat16,
                                 enabled=self.cfg.run.precision == "bf16"):
                 return vmap(one, randomness="error")(params, inp)
@@ -241,18 +242,15 @@ class Population:
     @contextmanager
     def _untouched(opt, rows: set):
         """RMSprop's running averages of seeds ``rows`` as they were before the step inside (a zero
-        gradient would still decay them)."""
+        gradient would still decay them). The on-policy step of the same iteration has made them."""
         if not rows:
             yield
             return
         idx = torch.tensor(sorted(rows))
-        params = [p for g in opt.param_groups for p in g["params"]]
-        before = {p: opt.state[p]["square_avg"][idx].clone() if "square_avg" in opt.state.get(p, {}) else None
-                  for p in params}
+        before = {p: st["square_avg"][idx].clone() for p, st in opt.state.items()}
         yield
         for p, sq in before.items():
-            if "square_avg" in opt.state.get(p, {}):
-                opt.state[p]["square_avg"][idx] = 0.0 if sq is None else sq
+            opt.state[p]["square_avg"][idx] = sq
 
     @staticmethod
     def _stage(carries, seqs):

@@ -21,9 +21,10 @@ COMMON=(--tasks "$TASKS" --timesteps 7500000 --set rollout.env_backend=auto --wo
 # The datasets are the shipped ones: the experts' sampled actions (docs/experts.md, "Shipped
 # datasets"; the earlier grid on mean actions is in results/paper-grid-mean-actions/).
 # The recurrent runs use the default sawtooth with the kept graph (rollout.tbptt_graph="kept", since
-# 2026-12-18; docs/method.md). The 7 runs published before, with the re-run sawtooth, train with other
-# settings than today's defaults: the tables leave them out, and a new run of the same cell moves the
-# old one to results/paper-grid-rerun/ when it is published.
+# 2026-12-18; docs/method.md). The 7 runs published before, with the re-run sawtooth, are in
+# results/paper-grid-rerun/; the tables leave them out.
+# On a machine whose $OUT lacks the published runs, copy them in first so the sweep skips them:
+#   mkdir -p $OUT && cp -r results/paper-grid/* $OUT/
 for seed in 0 1 2; do
   bmil sweep --algos bmil,gail-rf "${COMMON[@]}" --seeds $seed --out "$OUT" --resume
 done
