@@ -6,9 +6,10 @@ import os
 import numpy as np
 import pytest
 
+from bmil.cli import main
 from bmil.experiments.probe import hidden_sensors, probe_run, ridge_r2
 from bmil.experiments.report import write_report
-from bmil.experiments.sweep import parse_seeds, plan, sweep
+from bmil.experiments.sweep import parse_seeds, plan, read_plan, sweep
 
 TASK = "InvertedPendulum-P"
 SMALL = ["rollout.num_envs=4", "rollout.num_expert_streams=2", "rollout.num_demos=5", "run.log_every=2"]
@@ -32,6 +33,49 @@ def test_sweep_passes_a_dataset_to_every_run():
     cmds = [s.command() for s in plan(["bmil", "gail"], [TASK], [0], 100, "x", demos="d.npz")]
     assert all(c[c.index("--demos") + 1] == "d.npz" for c in cmds)
     assert "--demos" not in plan(["bmil"], [TASK], [0], 100, "x")[0].command()
+
+
+def test_a_plan_file_runs_its_blocks_in_order_once_each(tmp_path):
+    f = tmp_path / "grid.plan"
+    f.write_text("# the central claim first\n"
+                 "bmil,gail-rf  Hopper-P,Ant-P  0   # seed 0 of both\n\n"
+                 "gail  Hopper-P  0-1\n"
+                 "bmil  Hopper-P  0,1\n")  # bmil Hopper-P seed 0 again: it stays where first named
+    specs = read_plan(f, 100, tmp_path / "out", ["run.log_every=2"])
+    assert [(s.algo, s.task, s.seed) for s in specs] == [
+        ("bmil", "Hopper-P", 0), ("gail-rf", "Hopper-P", 0), ("bmil", "Ant-P", 0), ("gail-rf", "Ant-P", 0),
+        ("gail", "Hopper-P", 0), ("gail", "Hopper-P", 1), ("bmil", "Hopper-P", 1)]
+    assert all(s.sets == ["run.log_every=2"] and s.timesteps == 100 for s in specs)
+    assert specs == plan(["bmil", "gail-rf"], ["Hopper-P", "Ant-P"], [0], 100, tmp_path / "out", ["run.log_every=2"]) + \
+        plan(["gail"], ["Hopper-P"], [0, 1], 100, tmp_path / "out", ["run.log_every=2"]) + \
+        plan(["bmil"], ["Hopper-P"], [1], 100, tmp_path / "out", ["run.log_every=2"])
+    pop = tmp_path / "pop.plan"
+    pop.write_text("bmil Hopper-P 0-2\nbmil Hopper-P 3\n")
+    with pytest.raises(ValueError, match=r"line 2: bmil on Hopper-P is a population named before with seeds \[0, 1, 2\]"):
+        read_plan(pop, 100, tmp_path, population=True)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("bmil Hopper-P\n", r"line 1: 'bmil Hopper-P' has 2 fields; a plan line is `ALGOS TASKS SEEDS`"),
+    ("# nothing\n\n", "names no runs"),
+    ("bmil Hopper-P 0\nbmill Hopper-P 0\n", r"line 2: unknown algorithm 'bmill'"),
+    ("bmil Hopper-P 0-x\n", r"line 1: seeds '0-x': write them as a range or a list of integers"),
+])
+def test_a_bad_plan_file_is_named_with_its_line_before_anything_runs(tmp_path, capsys, text, message):
+    f = tmp_path / "grid.plan"
+    f.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        read_plan(f, 100, tmp_path / "out")
+    assert main(["sweep", "--plan", str(f), "--timesteps", "100", "--out", str(tmp_path / "out")]) == 2
+    assert "Traceback" not in capsys.readouterr().err and not (tmp_path / "out").exists()
+    assert main(["sweep", "--plan", str(tmp_path / "none.plan"), "--timesteps", "100", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "plan file" in err and "none.plan not found" in err
+    f.write_text("bmil Hopper-P 0\n")
+    assert main(["sweep", "--plan", str(f), "--seeds", "1", "--timesteps", "100", "--out", str(tmp_path)]) == 2
+    assert "takes --plan or --seeds, not both" in capsys.readouterr().err
+    assert main(["sweep", "--plan", str(f), "--out", str(tmp_path)]) == 2
+    assert "--plan needs --timesteps" in capsys.readouterr().err
 
 
 def test_local_sweep_runs_every_run(swept):

@@ -6,17 +6,28 @@ import json
 
 
 def cmd_sweep(args) -> None:
-    from bmil.experiments.sweep import format_progress, parse_seeds, plan, planned, progress, split_names, sweep
+    from bmil.experiments.sweep import (format_progress, parse_seeds, plan, planned, progress, read_plan,
+                                        split_names, sweep)
 
-    missing = [f"--{k}" for k in ("algos", "tasks", "timesteps") if getattr(args, k) is None]
-    if args.status and len(missing) == 3:  # the plan of the sweeps that ran into --out
-        print(format_progress(progress(planned(args.out))))
-        return
-    if missing:
-        raise ValueError(f"bmil sweep needs {', '.join(missing)} (only `--out DIR --status` goes without them, "
-                         f"reading the plan from DIR/sweep.json)")
-    specs = plan(split_names(args.algos), split_names(args.tasks), parse_seeds(args.seeds), args.timesteps, args.out,
-                 args.set, args.eval_episodes, args.demos, population=args.population)
+    if args.plan is not None:
+        given = [f"--{k}" for k in ("algos", "tasks", "seeds") if getattr(args, k) is not None]
+        if given:
+            raise ValueError(f"bmil sweep takes --plan or {', '.join(given)}, not both: the plan file's lines name "
+                             f"the algorithms, tasks and seeds")
+        if args.timesteps is None:
+            raise ValueError("bmil sweep --plan needs --timesteps (agent steps per run)")
+        specs = read_plan(args.plan, args.timesteps, args.out, args.set, args.eval_episodes, args.demos,
+                          population=args.population)
+    else:
+        missing = [f"--{k}" for k in ("algos", "tasks", "timesteps") if getattr(args, k) is None]
+        if args.status and len(missing) == 3:  # the plan of the sweeps that ran into --out
+            print(format_progress(progress(planned(args.out))))
+            return
+        if missing:
+            raise ValueError(f"bmil sweep needs {', '.join(missing)} or --plan FILE (only `--out DIR --status` goes "
+                             f"without them, reading the plan from DIR/sweep.json)")
+        specs = plan(split_names(args.algos), split_names(args.tasks), parse_seeds(args.seeds or "0"), args.timesteps,
+                     args.out, args.set, args.eval_episodes, args.demos, population=args.population)
     if args.status:
         print(format_progress(progress(specs)))
         return
@@ -140,7 +151,10 @@ def add_commands(sub) -> None:
     s = sub.add_parser("sweep", help="run a grid of algorithms x tasks x seeds, locally or on Ray (resumable)")
     s.add_argument("--algos", help="comma-separated presets, e.g. bmil,gail-rf (required but with --status)")
     s.add_argument("--tasks", help="comma-separated tasks, e.g. Hopper-P,Walker2d-P,Pendulum-v1[0,1] (required but with --status)")
-    s.add_argument("--seeds", default="0", help="e.g. 0-4 or 0,2,3")
+    s.add_argument("--seeds", help="e.g. 0-4 or 0,2,3 (default 0)")
+    s.add_argument("--plan", metavar="FILE",
+                   help="runs from a file instead of --algos/--tasks/--seeds, in its order: one `ALGOS TASKS SEEDS` "
+                        "block per line (e.g. `bmil,gail-rf Hopper-P,Ant-P 0-2`), `#` comments")
     s.add_argument("--timesteps", type=int, help="agent steps per run (required but with --status)")
     s.add_argument("--out", required=True)
     s.add_argument("--workers", type=int, default=2, help="runs at a time (local), or CPUs of a local Ray instance")

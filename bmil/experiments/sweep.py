@@ -75,11 +75,14 @@ def parse_seeds(text: str) -> list[int]:
     seeds = []
     for part in text.split(","):
         part = part.strip()
-        if "-" in part:
-            a, b = part.split("-", 1)
-            seeds += list(range(int(a), int(b) + 1))
-        elif part:
-            seeds.append(int(part))
+        try:
+            if "-" in part:
+                a, b = part.split("-", 1)
+                seeds += list(range(int(a), int(b) + 1))
+            elif part:
+                seeds.append(int(part))
+        except ValueError:
+            raise ValueError(f"seeds {text!r}: write them as a range or a list of integers, e.g. 0-4 or 0,2,3") from None
     if not seeds:
         raise ValueError(f"no seeds in {text!r}")
     return seeds
@@ -101,6 +104,42 @@ def plan(algos: list[str], tasks: list[str], seeds: list[int], timesteps: int, o
                         seeds=list(seeds)) for t in tasks for a in algos]
     return [RunSpec(a, t, s, timesteps, str(out / a / run_folder(t) / f"seed{s}"), list(sets or []), eval_episodes,
                     demos) for t in tasks for a in algos for s in seeds]
+
+
+def read_plan(path: str | Path, timesteps: int, out: str | Path, sets: list[str] | None = None,
+              eval_episodes: int | None = None, demos: str | None = None, population: bool = False) -> list[RunSpec]:
+    """Runs from a plan file, in its order: one block per line, ``ALGOS TASKS SEEDS`` written as
+    ``--algos``, ``--tasks`` and ``--seeds`` are (``bmil,gail-rf Hopper-P,Ant-P 0``); ``#`` starts a
+    comment. A run named twice runs where it is first named. One sweep over the whole file keeps
+    every worker busy until its last run, where one sweep per block would leave workers idle
+    at each block's end."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"plan file {path} not found")
+    specs, seen = [], {}  # out -> its seeds (a population's)
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != 3:
+            raise ValueError(f"{path}, line {n}: {line.strip()!r} has {len(fields)} fields; a plan line is "
+                             f"`ALGOS TASKS SEEDS`, e.g. `bmil,gail-rf Hopper-P,Ant-P 0-2`")
+        try:
+            block = plan(split_names(fields[0]), split_names(fields[1]), parse_seeds(fields[2]), timesteps, out,
+                         sets, eval_episodes, demos, population)
+        except ValueError as e:
+            raise ValueError(f"{path}, line {n}: {e}") from None
+        for spec in block:
+            if spec.out in seen:
+                if population and spec.seeds != seen[spec.out]:
+                    raise ValueError(f"{path}, line {n}: {spec.algo} on {spec.task} is a population named "
+                                     f"before with seeds {seen[spec.out]}; name all of its seeds on one line")
+                continue
+            seen[spec.out] = spec.seeds
+            specs.append(spec)
+    if not specs:
+        raise ValueError(f"plan file {path} names no runs (a line is `ALGOS TASKS SEEDS`)")
+    return specs
 
 
 def planned(out: str | Path) -> list[RunSpec]:

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The reproduction of the paper's Tables 1 and 2: five methods on the six -P tasks, seeds 0-2,
-# 10M paper timesteps (7.5M agent steps) each, the default (paper) configuration. 90 runs.
+# 10M paper timesteps (7.5M agent steps) each, the default (paper) configuration. 90 runs, in the
+# order of paper-grid.plan, as one sweep: every worker stays busy until the grid's last run.
 # Resumable: run it again and finished runs are skipped, the others resume from their checkpoints.
 #
-#   OUT=~/bmil-runs/paper-grid WORKERS=1 bash docs/results/paper-grid.sh
+#   OUT=~/bmil-runs/paper-grid WORKERS=2 bash docs/results/paper-grid.sh
 #
 # Where it stands (reads the run folders only; safe while it runs):
-#   bmil sweep --algos bmil,gail-rf,gail,gail-stack,gail-rr --tasks $TASKS --seeds 0-2 --timesteps 7500000 --out $OUT --status
+#   bmil sweep --plan docs/results/paper-grid.plan --timesteps 7500000 --out $OUT --status
 # Publish each finished run (compact: summary, config, gzipped metrics, acting networks):
 #   for d in $OUT/*/*/seed*; do [ -f $d/summary.json ] && bmil publish $d --results results/paper-grid; done
 # Then the tables, from what is committed:
@@ -14,10 +15,6 @@
 set -euo pipefail
 OUT=${OUT:-$HOME/bmil-runs/paper-grid}
 WORKERS=${WORKERS:-1}
-TASKS=Hopper-P,InvertedDoublePendulum-P,HalfCheetah-P,Walker2d-P,Ant-P,Humanoid-P  # Hopper first: GAIL-RF collapsed there
-COMMON=(--tasks "$TASKS" --timesteps 7500000 --set rollout.env_backend=auto --workers "$WORKERS")
-# The paper's central claim first: BMIL and GAIL-RF on every task, seed by seed, so that each
-# finished seed gives a whole row of Table 2; then the cheap feed-forward baselines, then GAIL-RR.
 # The datasets are the shipped ones: the experts' sampled actions (docs/experts.md, "Shipped
 # datasets"; the earlier grid on mean actions is in results/paper-grid-mean-actions/).
 # The recurrent runs use the default sawtooth with the kept graph (rollout.tbptt_graph="kept", since
@@ -25,8 +22,5 @@ COMMON=(--tasks "$TASKS" --timesteps 7500000 --set rollout.env_backend=auto --wo
 # results/paper-grid-rerun/; the tables leave them out.
 # On a machine whose $OUT lacks the published runs, copy them in first so the sweep skips them:
 #   mkdir -p $OUT && cp -r results/paper-grid/* $OUT/
-for seed in 0 1 2; do
-  bmil sweep --algos bmil,gail-rf "${COMMON[@]}" --seeds $seed --out "$OUT" --resume
-done
-bmil sweep --algos gail,gail-stack "${COMMON[@]}" --seeds 0-2 --out "$OUT" --resume
-bmil sweep --algos gail-rr "${COMMON[@]}" --seeds 0-2 --out "$OUT" --resume
+bmil sweep --plan "$(dirname "$0")/paper-grid.plan" --timesteps 7500000 --set rollout.env_backend=auto \
+  --workers "$WORKERS" --out "$OUT" --resume
