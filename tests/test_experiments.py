@@ -68,14 +68,18 @@ def test_a_bad_plan_file_is_named_with_its_line_before_anything_runs(tmp_path, c
         read_plan(f, 100, tmp_path / "out")
     assert main(["sweep", "--plan", str(f), "--timesteps", "100", "--out", str(tmp_path / "out")]) == 2
     assert "Traceback" not in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+def test_a_plan_is_refused_when_missing_or_mixed_with_the_grid_flags(tmp_path, capsys):
     assert main(["sweep", "--plan", str(tmp_path / "none.plan"), "--timesteps", "100", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "plan file" in err and "none.plan not found" in err
+    f = tmp_path / "grid.plan"
     f.write_text("bmil Hopper-P 0\n")
     assert main(["sweep", "--plan", str(f), "--seeds", "1", "--timesteps", "100", "--out", str(tmp_path)]) == 2
     assert "takes --plan or --seeds, not both" in capsys.readouterr().err
     assert main(["sweep", "--plan", str(f), "--out", str(tmp_path)]) == 2
-    assert "--plan needs --timesteps" in capsys.readouterr().err
+    assert "--plan needs --timesteps" in capsys.readouterr().err and not (tmp_path / "sweep.json").exists()
 
 
 def test_local_sweep_runs_every_run(swept):
