@@ -305,6 +305,70 @@ def test_publish_again_replaces_whole_and_refuses_what_would_lose_a_run(finished
     assert not (tmp_path / "third").exists()
 
 
+def test_publish_a_folder_of_runs_publishes_what_finished_and_is_new(finished_run, tmp_path, capsys):
+    """`bmil publish SWEEP_OUT`: every finished run not yet published as it is, the unfinished ones
+    named; a conflict anywhere refuses the whole call before anything is written."""
+    import shutil
+    from pathlib import Path
+
+    from bmil.cli import main
+
+    sweep, results = tmp_path / "sweep", tmp_path / "results"
+
+    def run(seed, finished=True, name="bmil"):
+        d = Path(shutil.copytree(finished_run, sweep / name / "InvertedPendulum-P" / f"seed{seed}",
+                                 ignore=shutil.ignore_patterns(".lock")))
+        s = json.loads((d / "summary.json").read_text())
+        (d / "summary.json").write_text(json.dumps({**s, "seed": seed}))
+        if not finished:
+            (d / "summary.json").unlink()
+        return d
+
+    def published():
+        return {str(p.relative_to(results)): p.read_bytes() for p in sorted(results.rglob("*")) if p.is_file()}
+
+    s0, _, _ = run(0), run(1), run(2, finished=False)
+    assert main(["publish", str(sweep), "--results", str(results)]) == 0
+    out = capsys.readouterr().out
+    assert "2 published, 0 already published as they are, 1 not finished (no summary.json): " \
+           "bmil/InvertedPendulum-P/seed2" in out
+    first = published()
+    assert sorted({k.rsplit("/", 1)[0] for k in first}) == ["bmil/InvertedPendulum-P/seed0",
+                                                             "bmil/InvertedPendulum-P/seed1"]
+    assert main(["publish", str(sweep), "--results", str(results)]) == 0
+    assert "0 published, 2 already published as they are" in capsys.readouterr().out
+    assert published() == first
+
+    s = json.loads((s0 / "summary.json").read_text())  # re-evaluated: published again
+    (s0 / "summary.json").write_text(json.dumps({**s, "final_return_mean": s["final_return_mean"] + 1}))
+    assert main(["publish", str(sweep), "--results", str(results)]) == 0
+    assert "1 published, 1 already published as they are" in capsys.readouterr().out
+    second = published()
+    assert json.loads(second["bmil/InvertedPendulum-P/seed0/summary.json"]) == json.loads(
+        (s0 / "summary.json").read_text())
+
+    (s0 / "summary.json").write_text(json.dumps(s))  # new again, and then a conflict further on
+    other = run(1, name="zz-other")
+    top = json.loads((other / "config.json").read_text())
+    top["config"]["loss"]["reg_coef"] = 0.5
+    (other / "config.json").write_text(json.dumps(top))
+    s1 = json.loads((other / "summary.json").read_text())
+    (other / "summary.json").write_text(json.dumps({**s1, "final_return_mean": -1.0}))
+    assert main(["publish", str(sweep), "--results", str(results)]) == 2
+    assert "already holds bmil seed 1 trained with other settings" in capsys.readouterr().err
+    assert published() == second  # seed 0's new summary was not published either
+    shutil.rmtree(sweep / "zz-other")
+
+    run(0, name="twin")  # the same seed as bmil/.../seed0, both new
+    assert main(["publish", str(sweep), "--results", str(results)]) == 2
+    assert "would both publish to" in capsys.readouterr().err
+    assert published() == second
+
+    (tmp_path / "empty").mkdir()
+    assert main(["publish", str(tmp_path / "empty"), "--results", str(results)]) == 2
+    assert "holds no run (no config.json in it or below it)" in capsys.readouterr().err
+
+
 def test_saturation_counts_an_accuracy_of_exactly_the_threshold_however_it_was_written():
     from bmil.experiments.diagnostics import SATURATED, saturated
     f32 = float(np.float32(SATURATED))  # 19/20 as a float32 logs as 0.949999988 in a run's own CSV

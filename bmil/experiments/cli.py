@@ -78,7 +78,82 @@ def cmd_publish(args) -> None:
     summary.json, config.json, probe.json, metrics.csv.gz (numbers to 6 significant digits),
     training.png drawn small (about 60 kB), and model.pt with the acting networks only (belief and
     actor; `bmil eval` and BMILPolicy.load read it). The folder is built beside its destination and
-    swapped in whole, so a failure leaves the published copy as it was and no stale file stays."""
+    swapped in whole, so a failure leaves the published copy as it was and no stale file stays.
+
+    Given a folder of runs (a sweep's --out) instead of one run, it publishes every finished run
+    under it whose published copy is missing or older, and says what it left: a sweep's results are
+    published as they finish by running it again. Every run is checked before any is written."""
+    from pathlib import Path
+
+    from bmil.utils.io import read_json
+
+    root = Path(args.run)
+    batch = root.is_dir() and not (root / "summary.json").exists() and not (root / "config.json").exists()
+    if not batch:
+        runs = [root]
+    else:  # hidden folders are publish's own half-built copies
+        runs = sorted(p.parent for p in root.rglob("config.json")
+                      if not any(part.startswith(".") for part in p.relative_to(root).parts))
+        if not runs:
+            raise FileNotFoundError(f"{root} holds no run (no config.json in it or below it): give a finished run's "
+                                    f"folder, or a folder of runs such as a sweep's --out")
+    jobs, same, unfinished = {}, 0, []
+    for run in runs:
+        if batch and not (run / "summary.json").exists():
+            unfinished.append(run)
+            continue
+        dest = _publish_dest(run, Path(args.results))
+        if batch and (dest / "summary.json").exists() and \
+                read_json(dest / "summary.json") == read_json(run / "summary.json"):
+            same += 1
+            continue
+        if dest in jobs:
+            raise ValueError(f"{jobs[dest]} and {run} would both publish to {dest} (the same algorithm, task and "
+                             f"seed): publish them one at a time into different --results folders")
+        _check_publish(run, dest)
+        jobs[dest] = run
+    for dest, run in jobs.items():
+        _publish(run, dest)
+    if batch:
+        left = f": {', '.join(str(r.relative_to(root)) for r in unfinished)}" if unfinished else ""
+        print(f"{len(jobs)} published, {same} already published as they are, {len(unfinished)} not finished "
+              f"(no summary.json){left}")
+
+
+def _publish_dest(run, results):
+    """Where the finished ``run`` publishes in the folder ``results``."""
+    from bmil.envs import run_folder
+    from bmil.utils.io import read_json
+
+    if not (run / "summary.json").exists():
+        raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
+    s = read_json(run / "summary.json")
+    return results / s["algo"] / run_folder(s["task"]) / f"seed{s['seed']}"
+
+
+def _check_publish(run, dest) -> None:
+    """Refuse, before anything is written, what cannot be published or would lose a published run:
+    no metrics, a model that does not load, the copy itself, or the same seed trained otherwise."""
+    from bmil.algos.policy import BMILPolicy
+    from bmil.experiments.plots import metrics_file
+    from bmil.experiments.report import training_settings
+    from bmil.utils.io import read_json
+
+    if not metrics_file(run).exists():
+        raise FileNotFoundError(f"{run} holds no metrics.csv (or metrics.csv.gz): it cannot be published")
+    if dest.resolve() == run.resolve():
+        raise ValueError(f"{run} is already the published copy; give another --results folder")
+    if (dest / "config.json").exists():  # the same seed trained otherwise must not replace it unnoticed
+        mine, theirs = read_json(run / "config.json"), read_json(dest / "config.json")
+        same = lambda c: (training_settings(c["config"]), c["config"].get("run", {}).get("timesteps"))
+        if same(mine) != same(theirs):
+            raise ValueError(f"{dest} already holds {read_json(run / 'summary.json')['algo']} seed "
+                             f"{dest.name[4:]} trained with other settings or another budget; publish into another "
+                             f"--results folder, or remove it first")
+    BMILPolicy.load(run)
+
+
+def _publish(run, dest) -> None:
     import csv
     import gzip
     import io
@@ -87,27 +162,10 @@ def cmd_publish(args) -> None:
     from pathlib import Path
 
     from bmil.algos.policy import BMILPolicy
-    from bmil.envs import run_folder
     from bmil.experiments.plots import metrics_file, open_metrics, plot_run
-    from bmil.experiments.report import training_settings
-    from bmil.utils.io import atomic_write, read_json
+    from bmil.utils.io import atomic_write
 
-    run = Path(args.run)
-    if not (run / "summary.json").exists():
-        raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
-    if not metrics_file(run).exists():
-        raise FileNotFoundError(f"{run} holds no metrics.csv (or metrics.csv.gz): it cannot be published")
-    s = read_json(run / "summary.json")
-    dest = Path(args.results) / s["algo"] / run_folder(s["task"]) / f"seed{s['seed']}"
-    if dest.resolve() == run.resolve():
-        raise ValueError(f"{run} is already the published copy; give another --results folder")
-    if (dest / "config.json").exists():  # the same seed trained otherwise must not replace it unnoticed
-        mine, theirs = read_json(run / "config.json"), read_json(dest / "config.json")
-        same = lambda c: (training_settings(c["config"]), c["config"].get("run", {}).get("timesteps"))
-        if same(mine) != same(theirs):
-            raise ValueError(f"{dest} already holds {s['algo']} seed {s['seed']} trained with other settings or "
-                             f"another budget; publish into another --results folder, or remove it first")
-    policy = BMILPolicy.load(run)  # before anything is written: a run whose model does not load fails here
+    policy = BMILPolicy.load(run)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
     try:
@@ -144,8 +202,10 @@ def _six_digits(v: str) -> str:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("publish", help="copy a finished run's summary, config, gzipped metrics, plot and acting weights to results/")
-    s.add_argument("run")
+    s = sub.add_parser("publish", help="copy a finished run's summary, config, gzipped metrics, plot and acting weights "
+                                       "to results/; given a folder of runs (a sweep's --out), every finished run not "
+                                       "yet published as it is")
+    s.add_argument("run", help="a finished run's folder, or a folder of runs")
     s.add_argument("--results", default="results")
     s.set_defaults(func=cmd_publish)
     s = sub.add_parser("sweep", help="run a grid of algorithms x tasks x seeds, locally or on Ray (resumable)")

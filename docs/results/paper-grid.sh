@@ -8,8 +8,9 @@
 #
 # Where it stands (reads the run folders only; safe while it runs):
 #   bmil sweep --plan docs/results/paper-grid.plan --timesteps 7500000 --out $OUT --status
-# Publish each finished run (compact: summary, config, gzipped metrics, acting networks):
-#   for d in $OUT/*/*/seed*; do [ -f $d/summary.json ] && bmil publish $d --results results/paper-grid; done
+# Publish the runs finished since the last time (compact: summary, config, gzipped metrics, acting
+# networks; the unfinished ones are named and left):
+#   bmil publish $OUT --results results/paper-grid
 # Then the tables, from what is committed:
 #   bmil report results/paper-grid --out docs/results --paper-tables
 set -euo pipefail
