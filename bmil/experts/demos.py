@@ -1,8 +1,8 @@
 """A task's demonstrations, recorded from its shipped expert when there are none yet.
 
 ``bmil.data.load_demos`` only loads; this layer, above both the datasets and the experts, is
-what commands and the trainer call to get a task's dataset: a suite task whose dataset is too
-large to ship (Humanoid) has it recorded from the shipped expert into the cache on first use.
+what commands and the trainer call to get a task's dataset: a task with a shipped expert but no
+shipped dataset has it recorded from that expert into the cache on first use.
 """
 
 from __future__ import annotations
