@@ -81,10 +81,12 @@ def cmd_publish(args) -> None:
     swapped in whole, so a failure leaves the published copy as it was and no stale file stays.
 
     Given a folder of runs (a sweep's --out) instead of one run, it publishes every finished run
-    under it whose published copy is missing or older, and says what it left: a sweep's results are
-    published as they finish by running it again. Every run is checked before any is written."""
+    under it whose published copy is missing or has another summary.json, and says what it left:
+    a sweep's results are published as they finish by running it again. Every run is checked
+    before any is written."""
     from pathlib import Path
 
+    from bmil.envs import run_folder
     from bmil.utils.io import read_json
 
     root = Path(args.run)
@@ -99,41 +101,32 @@ def cmd_publish(args) -> None:
                                     f"folder, or a folder of runs such as a sweep's --out")
     jobs, same, unfinished = {}, 0, []
     for run in runs:
-        if batch and not (run / "summary.json").exists():
+        if not (run / "summary.json").exists():
+            if not batch:
+                raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
             unfinished.append(run)
             continue
-        dest = _publish_dest(run, Path(args.results))
-        if batch and (dest / "summary.json").exists() and \
-                read_json(dest / "summary.json") == read_json(run / "summary.json"):
+        summary = read_json(run / "summary.json")
+        dest = Path(args.results) / summary["algo"] / run_folder(summary["task"]) / f"seed{summary['seed']}"
+        if batch and (dest / "summary.json").exists() and read_json(dest / "summary.json") == summary:
             same += 1
             continue
         if dest in jobs:
-            raise ValueError(f"{jobs[dest]} and {run} would both publish to {dest} (the same algorithm, task and "
+            raise ValueError(f"{jobs[dest][0]} and {run} would both publish to {dest} (the same algorithm, task and "
                              f"seed): publish them one at a time into different --results folders")
-        _check_publish(run, dest)
-        jobs[dest] = run
-    for dest, run in jobs.items():
-        _publish(run, dest)
+        jobs[dest] = (run, _check_publish(run, dest, summary))
+    for dest, (run, policy) in jobs.items():
+        _publish(run, dest, policy)
     if batch:
         left = f": {', '.join(str(r.relative_to(root)) for r in unfinished)}" if unfinished else ""
         print(f"{len(jobs)} published, {same} already published as they are, {len(unfinished)} not finished "
               f"(no summary.json){left}")
 
 
-def _publish_dest(run, results):
-    """Where the finished ``run`` publishes in the folder ``results``."""
-    from bmil.envs import run_folder
-    from bmil.utils.io import read_json
-
-    if not (run / "summary.json").exists():
-        raise FileNotFoundError(f"{run} holds no summary.json: only finished runs are published")
-    s = read_json(run / "summary.json")
-    return results / s["algo"] / run_folder(s["task"]) / f"seed{s['seed']}"
-
-
-def _check_publish(run, dest) -> None:
-    """Refuse, before anything is written, what cannot be published or would lose a published run:
-    no metrics, a model that does not load, the copy itself, or the same seed trained otherwise."""
+def _check_publish(run, dest, summary):
+    """The run's policy, once it is known that ``run`` can be published to ``dest``. Refused before
+    anything is written: no metrics, a model that does not load, the copy itself, or the same seed
+    trained otherwise."""
     from bmil.algos.policy import BMILPolicy
     from bmil.experiments.plots import metrics_file
     from bmil.experiments.report import training_settings
@@ -147,13 +140,12 @@ def _check_publish(run, dest) -> None:
         mine, theirs = read_json(run / "config.json"), read_json(dest / "config.json")
         same = lambda c: (training_settings(c["config"]), c["config"].get("run", {}).get("timesteps"))
         if same(mine) != same(theirs):
-            raise ValueError(f"{dest} already holds {read_json(run / 'summary.json')['algo']} seed "
-                             f"{dest.name[4:]} trained with other settings or another budget; publish into another "
-                             f"--results folder, or remove it first")
-    BMILPolicy.load(run)
+            raise ValueError(f"{dest} already holds {summary['algo']} seed {summary['seed']} trained with other "
+                             f"settings or another budget; publish into another --results folder, or remove it first")
+    return BMILPolicy.load(run)
 
 
-def _publish(run, dest) -> None:
+def _publish(run, dest, policy) -> None:
     import csv
     import gzip
     import io
@@ -161,11 +153,9 @@ def _publish(run, dest) -> None:
     import tempfile
     from pathlib import Path
 
-    from bmil.algos.policy import BMILPolicy
     from bmil.experiments.plots import metrics_file, open_metrics, plot_run
     from bmil.utils.io import atomic_write
 
-    policy = BMILPolicy.load(run)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
     try:
