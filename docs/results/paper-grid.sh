@@ -23,5 +23,9 @@ WORKERS=${WORKERS:-1}
 # results/paper-grid-rerun/; the tables leave them out.
 # On a machine whose $OUT lacks the published runs, copy them in first so the sweep skips them:
 #   mkdir -p $OUT && cp -r results/paper-grid/* $OUT/
-bmil sweep --plan "$(dirname "$0")/paper-grid.plan" --timesteps 7500000 --set rollout.env_backend=auto \
+# The checkpoints of unfinished runs live only in $OUT: on a new machine those runs start over.
+# PLAN=FILE runs the same grid in another order (a plan file's run named twice runs where it is
+# first named), e.g. short runs first when the machine may not be kept until a long one ends.
+PLAN=${PLAN:-$(dirname "$0")/paper-grid.plan}
+bmil sweep --plan "$PLAN" --timesteps 7500000 --set rollout.env_backend=auto \
   --workers "$WORKERS" --out "$OUT" --resume
