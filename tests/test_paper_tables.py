@@ -82,7 +82,7 @@ def test_expert_normalized_order_and_aggregate(tables):
     assert "| Hopper | no: gail-rf >= bmil | gail-rf 2600 > bmil 2200 > gail 150 | gail-stack |" in text
     # IQM over Hopper's 3 seeds (3 values: nothing trimmed, so the mean) for the methods that have it
     agg = text.split("## Aggregate")[1].split("##")[0]
-    assert "Over the 1 tasks every method has runs on (Hopper)" in agg
+    assert "Over the 1 task bmil, gail-rf, gail all have runs on (Hopper):" in agg
     assert "| bmil | 3 | 0.66 |" in agg and "| gail | 3 | 0.04 |" in agg
 
 
@@ -97,6 +97,19 @@ def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
     assert "| bmil | 2 | 2400 | 2410 +- 5 (50) | 0.97 / 0.99 | 1.00 | 0.30 |" in gaps  # saturated all along
     assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
     assert imread(out / "paper_curves.png").shape[:2] == (720, 1350)  # the six panels' figure, 15 x 8 in at 90 dpi
+
+
+def test_a_method_started_on_one_task_is_left_out_of_the_aggregate_not_shrinking_it(tmp_path):
+    for algo, values in (("bmil", (2000, 2200, 2400)), ("gail", (100, 150, 200))):
+        for seed, v in enumerate(values):
+            _run(tmp_path, algo, "Hopper-P", seed, v)
+            _run(tmp_path, algo, "InvertedDoublePendulum-P", seed, v * 4, expert=9360.0)
+    _run(tmp_path, "gail-rr", "InvertedDoublePendulum-P", 0, 8800, expert=9360.0)
+    text = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text()
+    agg = text.split("## Aggregate")[1].split("## The paper's order")[0]
+    assert "Over the 2 tasks bmil, gail all have runs on (Inv.DoublePend., Hopper):" in agg
+    assert "| bmil | 3 |" in agg and "| gail | 3 |" in agg and "| gail-rr |" not in agg
+    assert "Left out, with too few runs on those tasks to share the aggregate: gail-rr (runs on Inv.DoublePend.)." in agg
 
 
 def test_aggregate_intervals_are_rebuilt_alike(tables):

@@ -221,25 +221,39 @@ def _gaps(table_runs: dict, scores: dict, fails: dict) -> list[str]:
 
 
 def _iqm(scores: dict, out: Path) -> list[str]:
-    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs,
-    on the tasks every method has runs on; each method with as many seeds as it has on all of them."""
-    tasks = [t for t, _ in ROWS if all(t in scores.get(a, {}) for a in scores)]
-    if not tasks:
-        return ["Not enough finished runs for the aggregate (the methods share no task yet)."]
-    seeds = {a: min(len(scores[a][t]) for t in tasks) for a in ALGOS if a in scores}
-    algos = [a for a in seeds if seeds[a] * len(tasks) >= 3]
-    if not algos:
+    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs.
+
+    The aggregate needs the same tasks for every method in it. It takes the largest block of
+    methods x tasks with runs (each method with as many seeds as it has on all of those tasks), so a
+    method that has started on one task only is left out and named rather than shrinking the
+    aggregate to that task."""
+    have = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
+    best = None
+    shared = tuple(t for t, _ in ROWS if all(t in v for v in have.values()))
+    for candidate in sorted({tuple(ts) for ts in have.values()} | {shared}):  # sorted: ties break alike
+        if not candidate:
+            continue
+        seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
+        members = [a for a in have if a in seeds and seeds[a] * len(candidate) >= 3]
+        key = (len(members) * len(candidate), len(members))
+        if members and (best is None or key > best[0]):
+            best = (key, list(candidate), members, seeds)
+    if best is None:
         return ["Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)."]
+    _, tasks, algos, seeds = best
     from rliable import metrics
 
     mats = {a: np.array([scores[a][t][:seeds[a]] for t in tasks]).T for a in algos}  # (runs, tasks)
     points, cis = interval_estimates(mats, lambda x: np.array([metrics.aggregate_iqm(x)]))
     names = dict(ROWS)
-    lines = [f"Over the {len(tasks)} tasks every method has runs on ({', '.join(names[t] for t in tasks)}):", "",
+    n = len(tasks)
+    lines = [f"Over the {n} task{'s' if n > 1 else ''} {', '.join(algos)} all have runs on "
+             f"({', '.join(names[t] for t in tasks)}):", "",
              "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
     lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | [{cis[a][0][0]:.2f}, {cis[a][1][0]:.2f}] |" for a in algos]
-    few = [a for a in seeds if a not in algos]
-    return lines + (["", f"Left out for fewer than 3 runs on those tasks: {', '.join(few)}."] if few else [])
+    few = [f"{a} (runs on {', '.join(names[t] for t in have[a])})" for a in have if a not in algos]
+    return lines + (["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
+                    if few else [])
 
 
 def _figure(table_runs: dict, out: Path) -> Path:
