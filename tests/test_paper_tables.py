@@ -6,10 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib.image import imread
+from rliable import metrics
 
 from bmil.algos.presets import make_config
 from bmil.cli import main
 from bmil.experiments.paper_tables import write_paper_tables
+from bmil.experiments.report import interval_estimates
 
 PAPER = 7_500_000
 
@@ -110,6 +112,19 @@ def test_a_method_started_on_one_task_is_left_out_of_the_aggregate_not_shrinking
     assert "Over the 2 tasks bmil, gail all have runs on (Inv.DoublePend., Hopper):" in agg
     assert "| bmil | 3 |" in agg and "| gail | 3 |" in agg and "| gail-rr |" not in agg
     assert "Left out, with too few runs on those tasks to share the aggregate: gail-rr (runs on Inv.DoublePend.)." in agg
+
+
+def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
+    """rliable resamples from NumPy's global stream; the report's intervals must not move with it."""
+    scores = {"a": np.random.default_rng(1).random((3, 5)), "b": np.random.default_rng(2).random((2, 5))}
+    iqm = lambda x: np.array([metrics.aggregate_iqm(x)])
+    got = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        _, cis = interval_estimates(scores, iqm, reps=500)
+        got.append({k: v.ravel().tolist() for k, v in cis.items()})
+        assert np.random.randint(1 << 30) == np.random.RandomState(seed).randint(1 << 30)  # caller's stream kept
+    assert got[0] == got[1]
 
 
 def test_aggregate_intervals_are_rebuilt_alike(tables):

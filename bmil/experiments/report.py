@@ -371,12 +371,21 @@ def _normalizable(finals, task) -> bool:
 
 def interval_estimates(scores: dict, func, reps: int = 2000):
     """rliable's stratified-bootstrap point estimates and 95% intervals, from a fixed random stream so
-    that the same runs rebuild the same figures."""
+    that the same runs rebuild the same figures.
+
+    rliable 1.2's StratifiedBootstrap draws its resamples from NumPy's global stream
+    (`np.random.choice` in `update_indices`), not from the `random_state` it is given, so the global
+    stream is seeded for the call and the caller's state put back after it."""
     from rliable import library as rly
 
-    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch has deprecated
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(0))
+    saved = np.random.get_state()
+    np.random.seed(0)
+    try:
+        with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch has deprecated
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(0))
+    finally:
+        np.random.set_state(saved)
 
 
 def _aggregate(finals, tasks, algos, out: Path):
