@@ -125,6 +125,9 @@ def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
         got.append({k: v.ravel().tolist() for k, v in cis.items()})
         assert np.random.randint(1 << 30) == np.random.RandomState(seed).randint(1 << 30)  # caller's stream kept
     assert got[0] == got[1]
+    # a method's interval is its own: the same without the method before it
+    _, alone = interval_estimates({"b": scores["b"]}, iqm, reps=500)
+    assert alone["b"].ravel().tolist() == got[0]["b"]
 
 
 def test_aggregate_intervals_are_rebuilt_alike(tables):

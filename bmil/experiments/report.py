@@ -375,17 +375,23 @@ def interval_estimates(scores: dict, func, reps: int = 2000):
 
     rliable 1.2's StratifiedBootstrap draws its resamples from NumPy's global stream
     (`np.random.choice` in `update_indices`), not from the `random_state` it is given, so the global
-    stream is seeded for the call and the caller's state put back after it."""
+    stream is seeded afresh for each method (its interval then depends on its own scores only, not on
+    which methods come before it) and the caller's state is put back after."""
     from rliable import library as rly
 
     saved = np.random.get_state()
-    np.random.seed(0)
+    points, intervals = {}, {}
     try:
-        with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch has deprecated
-            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-            return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(0))
+        for key, value in scores.items():
+            np.random.seed(0)
+            with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch has deprecated
+                warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+                p, i = rly.get_interval_estimates({key: value}, func, reps=reps, random_state=np.random.RandomState(0))
+            points.update(p)
+            intervals.update(i)
     finally:
         np.random.set_state(saved)
+    return points, intervals
 
 
 def _aggregate(finals, tasks, algos, out: Path):
