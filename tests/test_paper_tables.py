@@ -114,6 +114,18 @@ def test_a_method_started_on_one_task_is_left_out_of_the_aggregate_not_shrinking
     assert "Left out, with too few runs on those tasks to share the aggregate: gail-rr (runs on Inv.DoublePend.)." in agg
 
 
+def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):
+    """No method's own task set is shared by the others, but the three share two tasks."""
+    for algo, third in (("bmil", "Walker2d-P"), ("gail-rf", "Ant-P"), ("gail", "HalfCheetah-P")):
+        for task in ("InvertedDoublePendulum-P", "Hopper-P", third):
+            for seed in (0, 1):
+                _run(tmp_path, algo, task, seed, 1000 + 100 * seed)
+    _run(tmp_path, "gail-rr", "Humanoid-P", 0, 1000)
+    agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
+    assert "Over the 2 tasks bmil, gail-rf, gail all have runs on (Inv.DoublePend., Hopper):" in agg
+    assert "gail-rr (runs on Humanoid)." in agg
+
+
 def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
     """rliable resamples from NumPy's global stream; the report's intervals must not move with it."""
     scores = {"a": np.random.default_rng(1).random((3, 5)), "b": np.random.default_rng(2).random((2, 5))}

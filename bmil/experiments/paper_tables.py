@@ -14,6 +14,7 @@ are listed with the figures that explain them (D's accuracies, the policy's std,
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import sys
 from collections import defaultdict
@@ -229,8 +230,9 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     aggregate to that task."""
     have = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
     best = None
-    shared = tuple(t for t, _ in ROWS if all(t in v for v in have.values()))
-    for candidate in sorted({tuple(ts) for ts in have.values()} | {shared}):  # sorted: ties break alike
+    # every task set some group of methods shares (at most 2^5 groups); sorted, so ties break alike
+    groups = (g for k in range(1, len(have) + 1) for g in itertools.combinations(have, k))
+    for candidate in sorted({tuple(t for t, _ in ROWS if all(t in have[a] for a in g)) for g in groups}):
         if not candidate:
             continue
         seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
@@ -247,7 +249,8 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     points, cis = interval_estimates(mats, lambda x: np.array([metrics.aggregate_iqm(x)]))
     names = dict(ROWS)
     n = len(tasks)
-    lines = [f"Over the {n} task{'s' if n > 1 else ''} {', '.join(algos)} all have runs on "
+    who = f"{', '.join(algos)} all have" if len(algos) > 1 else f"{algos[0]} has"
+    lines = [f"Over the {n} task{'s' if n > 1 else ''} {who} runs on "
              f"({', '.join(names[t] for t in tasks)}):", "",
              "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
     lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | [{cis[a][0][0]:.2f}, {cis[a][1][0]:.2f}] |" for a in algos]
