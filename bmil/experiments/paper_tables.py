@@ -236,7 +236,7 @@ def _iqm(scores: dict, out: Path) -> list[str]:
         if not candidate:
             continue
         seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
-        members = [a for a in have if a in seeds and seeds[a] * len(candidate) >= 3]
+        members = [a for a in seeds if seeds[a] * len(candidate) >= 3]
         key = (len(members) * len(candidate), len(members))
         if members and (best is None or key > best[0]):
             best = (key, list(candidate), members, seeds)
