@@ -11,7 +11,7 @@ from rliable import metrics
 from bmil.algos.presets import make_config
 from bmil.cli import main
 from bmil.experiments.paper_tables import write_paper_tables
-from bmil.experiments.report import interval_estimates
+from bmil.experiments.report import interval_estimates, write_report
 
 PAPER = 7_500_000
 
@@ -140,6 +140,24 @@ def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
     # a method's interval is its own: the same without the method before it
     _, alone = interval_estimates({"b": scores["b"]}, iqm, reps=500)
     assert alone["b"].ravel().tolist() == got[0]["b"]
+
+
+def test_one_run_per_task_gets_no_interval_in_either_aggregate(tmp_path):
+    """The bootstrap is stratified by task: with one run per task it has nothing to resample, and
+    an interval [p, p] would claim a certainty the runs do not give."""
+    for task in ("InvertedDoublePendulum-P", "Hopper-P", "Walker2d-P"):
+        for seed, v in enumerate((2000, 2200, 2400)):
+            _run(tmp_path, "bmil", task, seed, v)
+        _run(tmp_path, "gail", task, 0, 300)
+    agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
+    assert "| gail | 1 | 0.09 | (no interval: one run per task) |" in agg
+    lo, hi = (float(x) for x in agg.split("| bmil | 3 | 0.66 | [")[1].split("]")[0].split(", "))
+    assert lo < 0.66 < hi
+    rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
+    gail = next(line for line in rep.splitlines() if line.startswith("| gail | 1 | "))
+    assert gail.count("(no interval: one run per task)") == 3 and "[" not in gail
+    bmil = next(line for line in rep.splitlines() if line.startswith("| bmil | 3 | "))
+    assert bmil.count(" [") == 3
 
 
 def test_aggregate_intervals_are_rebuilt_alike(tables):

@@ -26,7 +26,7 @@ from bmil.algos.config import RunConfig
 from bmil.envs import TASKS, parse_task
 from bmil.experiments.diagnostics import run_diagnostics
 from bmil.experiments.plots import band, finite_series
-from bmil.experiments.report import _metrics, collect, interval_estimates
+from bmil.experiments.report import _metrics, collect, interval_estimates, interval_text
 from bmil.utils.io import git_commit
 
 # the paper's row order and names
@@ -253,7 +253,8 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     lines = [f"Over the {n} task{'s' if n > 1 else ''} {who} runs on "
              f"({', '.join(names[t] for t in tasks)}):", "",
              "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
-    lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | [{cis[a][0][0]:.2f}, {cis[a][1][0]:.2f}] |" for a in algos]
+    lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | {interval_text(cis[a][0][0], cis[a][1][0], seeds[a])} |"
+              for a in algos]
     few = [f"{a} (runs on {', '.join(names[t] for t in have[a])})" for a in have if a not in algos]
     return lines + (["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
                     if few else [])

@@ -408,7 +408,7 @@ def _aggregate(finals, tasks, algos, out: Path):
             continue
         score[algo] = np.array([c[:n] for c in cols]).T  # (runs, tasks)
     if not score:
-        return None, None
+        return None, None, None
     from rliable import metrics
 
     funcs = {"IQM": metrics.aggregate_iqm, "Mean": metrics.aggregate_mean, "Median": metrics.aggregate_median}
@@ -430,7 +430,13 @@ def _aggregate(finals, tasks, algos, out: Path):
     plt.close(fig)
     rows = {a: {m: (float(points[a][i]), float(cis[a][0][i]), float(cis[a][1][i])) for i, m in enumerate(funcs)}
             for a in score}
-    return rows, path
+    return rows, {a: len(m) for a, m in score.items()}, path
+
+
+def interval_text(lo: float, hi: float, runs_per_task: int) -> str:
+    """A 95% interval as a table shows it. The bootstrap is stratified by task, so with one run per task
+    every resample is the original and the interval would read [p, p]: a certainty it does not have."""
+    return "(no interval: one run per task)" if runs_per_task < 2 else f"[{lo:.2f}, {hi:.2f}]"
 
 
 def write_report(paths: list[str | Path], out: str | Path, commit: str | None = None) -> Path:
@@ -496,16 +502,19 @@ def write_report(paths: list[str | Path], out: str | Path, commit: str | None = 
         curves = _curves(runs, tasks, algos, out)
         lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
                   "", f"![learning curves]({curves.name})", ""]
-    rows, agg = _aggregate(finals, tasks, algos, out)
+    rows, per_task, agg = _aggregate(finals, tasks, algos, out)
     if rows and max(len(v) for v in finals.values()) * len(tasks) < 3:
         lines += ["## Aggregate over tasks", "", "Skipped: confidence intervals need at least 3 runs per algorithm.", ""]
         rows = None
     if rows:
         lines += ["## Aggregate over tasks", "",
-                  "Expert-normalized final scores, with 95% stratified-bootstrap confidence intervals (rliable).", "",
-                  "| algo | IQM | Mean | Median |", "|---|---|---|---|"]
+                  "Expert-normalized final scores over every task (a method without runs on each is left out), "
+                  "each method with as many runs per task as its fewest on any task, with 95% stratified-bootstrap "
+                  "confidence intervals (rliable).", "",
+                  "| algo | runs per task | IQM | Mean | Median |", "|---|---|---|---|---|"]
         for a, m in rows.items():
-            lines.append(f"| {a} | " + " | ".join(f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in m.values()) + " |")
+            lines.append(f"| {a} | {per_task[a]} | " + " | ".join(f"{p:.2f} {interval_text(lo, hi, per_task[a])}"
+                                                                for p, lo, hi in m.values()) + " |")
         lines += ["", f"![aggregate]({agg.name})", ""]
     probes = [r for r in runs if r["probe"] is not None]
     if probes:
