@@ -84,7 +84,7 @@ def test_expert_normalized_order_and_aggregate(tables):
     assert "| Hopper | no: gail-rf >= bmil | gail-rf 2600 > bmil 2200 > gail 150 | gail-stack |" in text
     # IQM over Hopper's 3 seeds (3 values: nothing trimmed, so the mean) for the methods that have it
     agg = text.split("## Aggregate")[1].split("##")[0]
-    assert "Over the 1 task bmil, gail-rf, gail all have runs on (Hopper):" in agg
+    assert "Over the 1 task bmil, gail-rf, gail all have two or more runs on (Hopper):" in agg
     assert "| bmil | 3 | 0.66 |" in agg and "| gail | 3 | 0.04 |" in agg
 
 
@@ -109,9 +109,27 @@ def test_a_method_started_on_one_task_is_left_out_of_the_aggregate_not_shrinking
     _run(tmp_path, "gail-rr", "InvertedDoublePendulum-P", 0, 8800, expert=9360.0)
     text = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text()
     agg = text.split("## Aggregate")[1].split("## The paper's order")[0]
-    assert "Over the 2 tasks bmil, gail all have runs on (Inv.DoublePend., Hopper):" in agg
+    assert "Over the 2 tasks bmil, gail all have two or more runs on (Inv.DoublePend., Hopper):" in agg
     assert "| bmil | 3 |" in agg and "| gail | 3 |" in agg and "| gail-rr |" not in agg
     assert "Left out, with too few runs on those tasks to share the aggregate: gail-rr (runs on Inv.DoublePend.)." in agg
+
+
+def test_the_aggregate_prefers_fewer_tasks_with_two_seeds_to_more_with_one(tmp_path):
+    """A sixth task with one seed per method would leave every interval empty; the block keeps the
+    five tasks with two seeds until the sixth has two as well."""
+    tasks = ("InvertedDoublePendulum-P", "Hopper-P", "Walker2d-P", "HalfCheetah-P", "Ant-P")
+    for algo in ("bmil", "gail"):
+        for task in tasks:
+            for seed in (0, 1):
+                _run(tmp_path, algo, task, seed, 1000 + 100 * seed)
+        _run(tmp_path, algo, "Humanoid-P", 0, 1000)
+    agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
+    assert "Over the 5 tasks bmil, gail all have two or more runs on (" in agg and "Humanoid" not in agg.split(":")[0]
+    assert "| bmil | 2 |" in agg and "| gail | 2 |" in agg and "no interval" not in agg
+    for algo in ("bmil", "gail"):
+        _run(tmp_path, algo, "Humanoid-P", 1, 1100)
+    agg = write_paper_tables([tmp_path], tmp_path / "tables2", "cmd").read_text().split("## Aggregate")[1]
+    assert "Over the 6 tasks bmil, gail all have two or more runs on (" in agg
 
 
 def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):
@@ -122,7 +140,7 @@ def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):
                 _run(tmp_path, algo, task, seed, 1000 + 100 * seed)
     _run(tmp_path, "gail-rr", "Humanoid-P", 0, 1000)
     agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
-    assert "Over the 2 tasks bmil, gail-rf, gail all have runs on (Inv.DoublePend., Hopper):" in agg
+    assert "Over the 2 tasks bmil, gail-rf, gail all have two or more runs on (Inv.DoublePend., Hopper):" in agg
     assert "gail-rr (runs on Humanoid)." in agg
 
 
@@ -145,15 +163,22 @@ def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
 def test_one_run_per_task_gets_no_interval_in_either_aggregate(tmp_path):
     """The bootstrap is stratified by task: with one run per task it has nothing to resample, and
     an interval [p, p] would claim a certainty the runs do not give."""
+    grid, only = tmp_path / "grid", tmp_path / "one-seed"
     for task in ("InvertedDoublePendulum-P", "Hopper-P", "Walker2d-P"):
         for seed, v in enumerate((2000, 2200, 2400)):
-            _run(tmp_path, "bmil", task, seed, v)
-        _run(tmp_path, "gail", task, 0, 300)
-    agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
-    assert "| gail | 1 | 0.09 | (no interval: one run per task) |" in agg
+            _run(grid, "bmil", task, seed, v)
+        _run(grid, "gail", task, 0, 300)
+        _run(only, "gail", task, 0, 300)
+    # paper-tables: a method with one run per task does not join a block whose others have an interval
+    agg = write_paper_tables([grid], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
     lo, hi = (float(x) for x in agg.split("| bmil | 3 | 0.66 | [")[1].split("]")[0].split(", "))
     assert lo < 0.66 < hi
-    rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
+    assert "| gail |" not in agg and "Left out, with too few runs on those tasks to share the aggregate: gail" in agg
+    # ... and where no method has two, the block is shown without intervals
+    agg = write_paper_tables([only], tmp_path / "tables-one", "cmd").read_text().split("## Aggregate")[1]
+    assert "| gail | 1 | 0.09 | (no interval: one run per task) |" in agg
+    # report.md takes every task: gail enters with its one run per task, without an interval
+    rep = write_report([grid], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
     gail = next(line for line in rep.splitlines() if line.startswith("| gail | 1 | "))
     assert gail.count("(no interval: one run per task)") == 3 and "[" not in gail
     bmil = next(line for line in rep.splitlines() if line.startswith("| bmil | 3 | "))

@@ -227,22 +227,28 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     The aggregate needs the same tasks for every method in it. It takes the largest block of
     methods x tasks with runs (each method with as many seeds as it has on all of those tasks), so a
     method that has started on one task only is left out and named rather than shrinking the
-    aggregate to that task."""
-    have = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
+    aggregate to that task. The block is sought first among the tasks where a method has two runs or
+    more, since the bootstrap is stratified by task and has nothing to resample in one; only where no
+    method has two runs on any task does it take tasks with one (at least 3 runs in all), shown without
+    intervals."""
+    ran = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
     best = None
-    # every task set some group of methods shares (at most 2^5 groups); sorted, so ties break alike
-    groups = (g for k in range(1, len(have) + 1) for g in itertools.combinations(have, k))
-    for candidate in sorted({tuple(t for t, _ in ROWS if all(t in have[a] for a in g)) for g in groups}):
-        if not candidate:
-            continue
-        seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
-        members = [a for a in seeds if seeds[a] * len(candidate) >= 3]
-        key = (len(members) * len(candidate), len(members))
-        if members and (best is None or key > best[0]):
-            best = (key, list(candidate), members, seeds)
+    for min_runs in (2, 1):  # tasks where each member has two runs, else where it has one
+        have = {a: [t for t in ts if len(scores[a][t]) >= min_runs] for a, ts in ran.items()}
+        have = {a: ts for a, ts in have.items() if ts}
+        # every task set some group of methods shares (at most 2^5 groups); sorted, so ties break alike
+        groups = (g for k in range(1, len(have) + 1) for g in itertools.combinations(have, k))
+        for candidate in sorted({tuple(t for t, _ in ROWS if all(t in have[a] for a in g)) for g in groups} - {()}):
+            seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
+            members = [a for a in seeds if seeds[a] * len(candidate) >= 3]
+            key = (len(members) * len(candidate), len(members))
+            if members and (best is None or key > best[0]):
+                best = (key, list(candidate), members, seeds, min_runs)
+        if best is not None:
+            break
     if best is None:
         return ["Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)."]
-    _, tasks, algos, seeds = best
+    _, tasks, algos, seeds, min_runs = best
     from rliable import metrics
 
     mats = {a: np.array([scores[a][t][:seeds[a]] for t in tasks]).T for a in algos}  # (runs, tasks)
@@ -250,12 +256,12 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     names = dict(ROWS)
     n = len(tasks)
     who = f"{', '.join(algos)} all have" if len(algos) > 1 else f"{algos[0]} has"
-    lines = [f"Over the {n} task{'s' if n > 1 else ''} {who} runs on "
+    lines = [f"Over the {n} task{'s' if n > 1 else ''} {who} {'two or more ' if min_runs > 1 else ''}runs on "
              f"({', '.join(names[t] for t in tasks)}):", "",
              "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
     lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | {interval_text(cis[a][0][0], cis[a][1][0], seeds[a])} |"
               for a in algos]
-    few = [f"{a} (runs on {', '.join(names[t] for t in have[a])})" for a in have if a not in algos]
+    few = [f"{a} (runs on {', '.join(names[t] for t in ran[a])})" for a in ran if a not in algos]
     return lines + (["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
                     if few else [])
 
