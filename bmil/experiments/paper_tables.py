@@ -229,7 +229,7 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     method that has started on one task only is left out and named rather than shrinking the
     aggregate to that task. The block is sought first among the tasks where a method has two runs or
     more, since the bootstrap is stratified by task and has nothing to resample in one; only where no
-    method has two runs on any task does it take tasks with one (at least 3 runs in all), shown without
+    such block holds 3 runs does it take tasks with one run (at least 3 runs in all), shown without
     intervals."""
     ran = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
     best = None
