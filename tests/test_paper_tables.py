@@ -177,12 +177,36 @@ def test_one_run_per_task_gets_no_interval_in_either_aggregate(tmp_path):
     # ... and where no method has two, the block is shown without intervals
     agg = write_paper_tables([only], tmp_path / "tables-one", "cmd").read_text().split("## Aggregate")[1]
     assert "| gail | 1 | 0.09 | (no interval: one run per task) |" in agg
-    # report.md takes every task: gail enters with its one run per task, without an interval
+    # report.md's aggregate takes the same block: bmil with its intervals, gail named and left out
     rep = write_report([grid], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
+    bmil = next(line for line in rep.splitlines() if line.startswith("| bmil | 3 | "))
+    assert bmil.count(" [") == 3 and "| gail |" not in rep
+    assert "Left out, with too few runs on those tasks: gail." in rep
+    # ... and with one run per task, every column says it has no interval
+    rep = write_report([only], tmp_path / "report-one").read_text().split("## Aggregate over tasks")[1]
     gail = next(line for line in rep.splitlines() if line.startswith("| gail | 1 | "))
     assert gail.count("(no interval: one run per task)") == 3 and "[" not in gail
-    bmil = next(line for line in rep.splitlines() if line.startswith("| bmil | 3 | "))
-    assert bmil.count(" [") == 3
+
+
+def test_both_aggregates_take_the_same_tasks_and_runs(tmp_path):
+    """report.md and paper-tables.md aggregate the same block: a method started on a fourth task
+    does not pull the others down to one run per task in either."""
+    for task in ("InvertedDoublePendulum-P", "Hopper-P", "Walker2d-P"):
+        for algo, base in (("bmil", 2000), ("gail-rf", 1800)):
+            for seed in (0, 1):
+                _run(tmp_path, algo, task, seed, base + 200 * seed)
+    _run(tmp_path, "bmil", "Ant-P", 0, 900)
+    _run(tmp_path, "gail-rr", "Hopper-P", 0, 500)
+    tables = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
+    rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
+    assert "Over the 3 tasks bmil, gail-rf all have two or more runs on (Inv.DoublePend., Hopper, Walker):" in tables
+    assert ("over the 3 tasks where bmil, gail-rf all have two or more runs "
+            "(Hopper-P, InvertedDoublePendulum-P, Walker2d-P)") in rep
+    assert "Left out, with too few runs on those tasks: gail-rr." in rep
+    # two runs per task each: intervals in both, none of them empty
+    bmil = next(line for line in rep.splitlines() if line.startswith("| bmil | 2 | "))
+    assert bmil.count(" [") == 3 and "no interval" not in bmil
+    assert "| bmil | 2 | " in tables and "no interval" not in tables
 
 
 def test_aggregate_intervals_are_rebuilt_alike(tables):

@@ -14,7 +14,6 @@ are listed with the figures that explain them (D's accuracies, the policy's std,
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import sys
 from collections import defaultdict
@@ -26,7 +25,7 @@ from bmil.algos.config import RunConfig
 from bmil.envs import TASKS, parse_task
 from bmil.experiments.diagnostics import run_diagnostics
 from bmil.experiments.plots import band, finite_series
-from bmil.experiments.report import _metrics, collect, interval_estimates, interval_text
+from bmil.experiments.report import _metrics, collect, interval_estimates, interval_text, shared_block
 from bmil.utils.io import git_commit
 
 # the paper's row order and names
@@ -222,33 +221,14 @@ def _gaps(table_runs: dict, scores: dict, fails: dict) -> list[str]:
 
 
 def _iqm(scores: dict, out: Path) -> list[str]:
-    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs.
-
-    The aggregate needs the same tasks for every method in it. It takes the largest block of
-    methods x tasks with runs (each method with as many seeds as it has on all of those tasks), so a
-    method that has started on one task only is left out and named rather than shrinking the
-    aggregate to that task. The block is sought first among the tasks where a method has two runs or
-    more, since the bootstrap is stratified by task and has nothing to resample in one; only where no
-    such block holds 3 runs does it take tasks with one run (at least 3 runs in all), shown without
-    intervals."""
+    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs,
+    on the block of methods x tasks that `report.shared_block` picks (the one report.md's aggregate
+    uses too); the methods it leaves out are named with the tasks they have runs on."""
     ran = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
-    best = None
-    for min_runs in (2, 1):  # tasks where each member has two runs, else where it has one
-        have = {a: [t for t in ts if len(scores[a][t]) >= min_runs] for a, ts in ran.items()}
-        have = {a: ts for a, ts in have.items() if ts}
-        # every task set some group of methods shares (at most 2^5 groups); sorted, so ties break alike
-        groups = (g for k in range(1, len(have) + 1) for g in itertools.combinations(have, k))
-        for candidate in sorted({tuple(t for t, _ in ROWS if all(t in have[a] for a in g)) for g in groups} - {()}):
-            seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
-            members = [a for a in seeds if seeds[a] * len(candidate) >= 3]
-            key = (len(members) * len(candidate), len(members))
-            if members and (best is None or key > best[0]):
-                best = (key, list(candidate), members, seeds, min_runs)
-        if best is not None:
-            break
-    if best is None:
+    block = shared_block({a: scores[a] for a in ran}, [t for t, _ in ROWS])
+    if block is None:
         return ["Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)."]
-    _, tasks, algos, seeds, min_runs = best
+    tasks, algos, seeds, min_runs = block
     from rliable import metrics
 
     mats = {a: np.array([scores[a][t][:seeds[a]] for t in tasks]).T for a in algos}  # (runs, tasks)

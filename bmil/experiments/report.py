@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import itertools
 import json
 import sys
 import warnings
@@ -394,43 +395,68 @@ def interval_estimates(scores: dict, func, reps: int = 2000):
     return points, intervals
 
 
-def _aggregate(finals, tasks, algos, out: Path):
-    """rliable interval estimates of expert-normalized final scores across tasks."""
-    score = {}
-    tasks = [t for t in tasks if _normalizable(finals, t)]
-    for algo in algos:
-        cols = []
-        for task in tasks:
-            s = finals.get((task, algo), [])
-            cols.append([x["final_return_mean"] / x["expert_return"] for x in s])
-        n = min(len(c) for c in cols) if cols else 0
-        if n == 0:
-            continue
-        score[algo] = np.array([c[:n] for c in cols]).T  # (runs, tasks)
-    if not score:
-        return None, None, None
-    from rliable import metrics
+def shared_block(scores: dict, tasks: list) -> tuple | None:
+    """The block of methods x tasks an aggregate over tasks is taken on: the same tasks for every
+    method in it, each method with as many runs as it has on the fewest of them.
 
-    funcs = {"IQM": metrics.aggregate_iqm, "Mean": metrics.aggregate_mean, "Median": metrics.aggregate_median}
-    agg = lambda x: np.array([f(x) for f in funcs.values()])
-    reps = 2000
-    points, cis = interval_estimates(score, agg, reps)
+    `scores[method][task]` lists a method's runs' scores (methods in the order wanted, `tasks` in the
+    order wanted). The block is the largest (methods x tasks, then methods) among the task sets some
+    group of methods shares, so a method that has started on one task only is left out rather than
+    shrinking the aggregate to that task. It is sought first among the tasks where a method has two
+    runs or more, since rliable's bootstrap is stratified by task and has nothing to resample in one;
+    only where no such block holds 3 runs of a method does it take tasks with one run (shown without
+    intervals). Returns (tasks, methods, runs per task of each, 2 or 1), or None where no method has
+    3 runs on shared tasks."""
+    ran = {a: [t for t in tasks if len(scores[a].get(t, ()))] for a in scores}
+    best = None
+    for min_runs in (2, 1):
+        have = {a: [t for t in ts if len(scores[a][t]) >= min_runs] for a, ts in ran.items()}
+        have = {a: ts for a, ts in have.items() if ts}
+        # every task set some group of methods shares (2^methods groups); sorted, so ties break alike
+        groups = (g for k in range(1, len(have) + 1) for g in itertools.combinations(have, k))
+        for candidate in sorted({tuple(t for t in tasks if all(t in have[a] for a in g)) for g in groups} - {()}):
+            seeds = {a: min(len(scores[a][t]) for t in candidate) for a in have if all(t in have[a] for t in candidate)}
+            members = [a for a in seeds if seeds[a] * len(candidate) >= 3]
+            key = (len(members) * len(candidate), len(members))
+            if members and (best is None or key > best[0]):
+                best = (key, list(candidate), members, {a: seeds[a] for a in members}, min_runs)
+        if best is not None:
+            return tuple(best[1:])
+    return None
+
+
+def _aggregate(finals, tasks, algos, out: Path):
+    """rliable interval estimates of expert-normalized final scores over the tasks of `shared_block`."""
+    tasks = [t for t in tasks if _normalizable(finals, t)]
+    scores = {a: {t: [x["final_return_mean"] / x["expert_return"] for x in finals.get((t, a), [])] for t in tasks}
+              for a in algos}
+    block = shared_block(scores, tasks)
+    if block is None:
+        return None
+    tasks, members, per_task, min_runs = block
     import matplotlib
 
     matplotlib.use("Agg")
-    from rliable import plot_utils
+    import matplotlib.pyplot as plt
+    from rliable import metrics, plot_utils
 
-    fig, _ = plot_utils.plot_interval_estimates(points, cis, metric_names=list(funcs), algorithms=list(score),
+    score = {a: np.array([scores[a][t][:per_task[a]] for t in tasks]).T for a in members}  # (runs, tasks)
+    funcs = {"IQM": metrics.aggregate_iqm, "Mean": metrics.aggregate_mean, "Median": metrics.aggregate_median}
+    points, cis = interval_estimates(score, lambda x: np.array([f(x) for f in funcs.values()]))
+    # rliable would draw a zero-width bar for one run per task; the label says why there is none
+    label = {a: a if per_task[a] > 1 else f"{a} (no interval)" for a in members}
+    fig, _ = plot_utils.plot_interval_estimates({label[a]: points[a] for a in members},
+                                                {label[a]: cis[a] for a in members}, metric_names=list(funcs),
+                                                algorithms=[label[a] for a in members],
                                                 xlabel="expert-normalized score", max_ticks=3, subfigure_width=4.0,
                                                 row_height=0.6, xlabel_y_coordinate=-0.5)
     path = out / "aggregate.png"
     fig.savefig(path, dpi=90, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
     plt.close(fig)
     rows = {a: {m: (float(points[a][i]), float(cis[a][0][i]), float(cis[a][1][i])) for i, m in enumerate(funcs)}
-            for a in score}
-    return rows, {a: len(m) for a, m in score.items()}, path
+            for a in members}
+    left = [a for a in algos if a not in members and any(len(v) for v in scores[a].values())]
+    return rows, per_task, path, tasks, min_runs, left
 
 
 def interval_text(lo: float, hi: float, runs_per_task: int) -> str:
@@ -502,19 +528,23 @@ def write_report(paths: list[str | Path], out: str | Path, commit: str | None = 
         curves = _curves(runs, tasks, algos, out)
         lines += ["", "## Learning curves", "", "Mean (line) and std (band) over seeds of the training-episode return.",
                   "", f"![learning curves]({curves.name})", ""]
-    rows, per_task, agg = _aggregate(finals, tasks, algos, out)
-    if rows and max(len(v) for v in finals.values()) * len(tasks) < 3:
-        lines += ["## Aggregate over tasks", "", "Skipped: confidence intervals need at least 3 runs per algorithm.", ""]
-        rows = None
-    if rows:
-        lines += ["## Aggregate over tasks", "",
-                  "Expert-normalized final scores over every task (a method without runs on each is left out), "
-                  "each method with as many runs per task as its fewest on any task, with 95% stratified-bootstrap "
-                  "confidence intervals (rliable).", "",
+    aggregate = _aggregate(finals, tasks, algos, out)
+    lines += ["## Aggregate over tasks", ""]
+    if aggregate is None:
+        lines += ["Skipped: the aggregate needs at least 3 runs of a method on the tasks it shares with the others.",
+                  ""]
+    else:
+        rows, per_task, agg, shared, min_runs, left = aggregate
+        lines += [f"Expert-normalized final scores over the {len(shared)} task{'s' if len(shared) > 1 else ''} where "
+                  f"{', '.join(rows)} {'all have' if len(rows) > 1 else 'has'} {'two or more ' if min_runs > 1 else ''}"
+                  f"runs ({', '.join(shared)}), each method with as many runs per task as its fewest on them, with 95% "
+                  "stratified-bootstrap confidence intervals (rliable; none where a method has one run per task).", "",
                   "| algo | runs per task | IQM | Mean | Median |", "|---|---|---|---|---|"]
         for a, m in rows.items():
             lines.append(f"| {a} | {per_task[a]} | " + " | ".join(f"{p:.2f} {interval_text(lo, hi, per_task[a])}"
                                                                 for p, lo, hi in m.values()) + " |")
+        if left:
+            lines += ["", f"Left out, with too few runs on those tasks: {', '.join(left)}."]
         lines += ["", f"![aggregate]({agg.name})", ""]
     probes = [r for r in runs if r["probe"] is not None]
     if probes:
