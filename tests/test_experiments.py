@@ -270,6 +270,7 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     from bmil.experiments.diagnostics import windows
     w = windows(dest, 200)  # 400 steps: two windows, each its own rows' means
     assert [(x["from"], x["to"]) for x in w] == [(0, 200), (200, 400)] and 0 <= w[0]["saturated_share"] <= 1
+    assert all(x["grad_norm_model_median"] > 0 and x["grad_norm_disc_median"] > 0 for x in w)
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err
 
@@ -387,7 +388,7 @@ def test_window_episode_length_is_not_fooled_by_streams_ending_together(tmp_path
     with (tmp_path / "metrics.csv").open("w") as f:
         f.write("update,agent_steps,episodes\n" + "".join(f"{i},{s},{e}\n" for i, (s, e) in enumerate(zip(steps, episodes))))
     w = windows(tmp_path, 250_000)
-    assert len(w) == 8
+    assert len(w) == 8 and all(x["grad_norm_disc_median"] is None for x in w)  # a log without the column
     for x in w:
         assert abs(x["episode_length"] - 1000) <= 1200 / 10 / 24 * 2, x  # the jumps are placed to a log row
     # streams whose episodes end at random times: the count grows at every row

@@ -1,6 +1,8 @@
 """The fidelity options of the 2018 code (config.py, loss.* and rollout.*): each does what its
 comment says, checked on one update or a hand-built example."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -69,6 +71,15 @@ def test_grad_clip(tmp_path, monkeypatch, clip):
     assert disc <= with_grad and len(call["ids"] & model) > 10
     # the reported norm is the joint one before clipping, and every gradient is scaled by the same factor
     assert stats["grad_norm"] == pytest.approx(call["norm"], rel=1e-5)
+    # each part's norm before the clip, beside the joint one: the model's and D's (D's unclipped when "model")
+    pre = dict(zip((id(p) for p in call["params"]), call["before"]))
+    norm_of = lambda gs: float(torch.sqrt(sum((g.double() ** 2).sum() for g in gs)))
+    assert stats["grad_norm_model"] == pytest.approx(norm_of([pre[i] for i in call["ids"] & model]), rel=1e-5)
+    d_pre = [pre[id(p)] if clip == "joint" else p.grad for p in tr.model.disc_parameters()]
+    assert stats["grad_norm_disc"] == pytest.approx(norm_of(d_pre), rel=1e-5) and stats["grad_norm_disc"] > 0
+    if clip == "joint":
+        assert stats["grad_norm"] == pytest.approx(math.hypot(stats["grad_norm_model"], stats["grad_norm_disc"]),
+                                                   rel=1e-5)
     coef = min(1.0, call["max"] / (call["norm"] + 1e-6))
     assert coef < 1e-2
     for b, a in zip(call["before"], call["after"]):

@@ -50,10 +50,14 @@ def _stack(trees: list):
     return first  # plain values (shared by every seed)
 
 
+def seed_norms(grads: list[torch.Tensor]) -> torch.Tensor:
+    """The 2-norm of stacked gradients for each seed (the leading axis)."""
+    return torch.stack([g.reshape(g.shape[0], -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
+
+
 def seed_clip_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
     """``clip_grad_norm_`` for each seed (the leading axis) of stacked gradients; returns the norms."""
-    sq = torch.stack([g.reshape(g.shape[0], -1).pow(2).sum(1) for g in grads]).sum(0)
-    norm = sq.sqrt()
+    norm = seed_norms(grads)
     coef = (max_norm / (norm + 1e-6)).clamp(max=1.0)
     for g in grads:
         g.mul_(coef.reshape(-1, *([1] * (g.dim() - 1))))
@@ -178,6 +182,7 @@ class Population:
         for opt in (self.model_opt, self.disc_opt):
             opt.zero_grad(set_to_none=True)
         (lc.disc_coef * out["disc_loss"].sum() + out["model_loss"].sum()).backward(retain_graph=self.retain)
+        parts = [self._norms(self.model_names), self._norms(self.disc_names)]  # as the single run logs them
         clipped = [self.params[n] for n in (self.names if lc.grad_clip == "joint" else self.model_names)]
         norms = seed_clip_([p.grad for p in clipped if p.grad is not None], lc.max_grad_norm)
         self._zero_rows(bad)
@@ -185,7 +190,8 @@ class Population:
         self.disc_opt.step()
         stats = [{k: float(v[i]) for k, v in out["stats"].items()} for i in range(len(ms))]
         for i, m in enumerate(ms):
-            stats[i]["grad_norm"] = float(norms[i])
+            stats[i].update(grad_norm=float(norms[i]), grad_norm_model=float(parts[0][i]),
+                            grad_norm_disc=float(parts[1][i]))
             if m.model.belief is not None:
                 BeliefCarry.finish_many([m.collector.carry, m.expert.carry], tree_map(lambda s: s[i], out["state"]))
             if m.model.disc_belief is not None:
@@ -261,6 +267,11 @@ class Population:
 
     def _nonfinite(self, losses: torch.Tensor) -> set:
         return {i for i in range(len(self.members)) if not torch.isfinite(losses[i])}
+
+    def _norms(self, names: list[str]) -> torch.Tensor:
+        """Each seed's gradient norm over the parameters ``names`` (zeros where none has a gradient)."""
+        grads = [self.params[n].grad for n in names if self.params[n].grad is not None]
+        return seed_norms(grads) if grads else torch.zeros(len(self.members))
 
     def _zero_rows(self, bad: set) -> None:
         """A seed that went non-finite takes no step (its weights stay as they were)."""

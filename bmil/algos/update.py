@@ -212,6 +212,12 @@ class Updater:
             return self.model_params + self.disc_params
         return self.model_params
 
+    @staticmethod
+    def _norm(params) -> float:
+        """The 2-norm of the gradients of ``params``, unchanged (0 where none has one)."""
+        grads = [p.grad for p in params if p.grad is not None]
+        return float(torch.nn.utils.get_total_norm(grads, foreach=True)) if grads else 0.0
+
     def _clip(self, params) -> float:
         """Clip the gradients' joint norm at loss.max_grad_norm; returns the norm before clipping."""
         return float(torch.nn.utils.clip_grad_norm_([p for p in params if p.grad is not None],
@@ -266,6 +272,8 @@ class Updater:
         self._check_finite(total, stats, "in the on-policy update")
         self.model_opt.zero_grad(set_to_none=True)
         total.backward(retain_graph=self.retain)
+        # each part's own norm before the clip: the joint norm alone cannot say which one spiked
+        stats["grad_norm_model"], stats["grad_norm_disc"] = self._norm(self.model_params), self._norm(self.disc_params)
         stats["grad_norm"] = self._clip(self._clipped_params())
         self.model_opt.step()
         if self.cfg.loss.imitation_disc == "pre_update":

@@ -92,7 +92,8 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
     """Per window of ``width`` agent steps: the means of the training return (the paper's metric), D's
     accuracies and reward, the policy's std and the learning rate, the share of logged updates with D
     saturated, the mean length of the episodes that ended in it (``_episode_length``) and the median
-    (clipped-before) gradient norm; where a run's swings come from shows here."""
+    (clipped-before) gradient norms, joint and of the model and D apart; where a run's swings come from
+    shows here."""
     c = _read(metrics_file(run))
     steps = np.asarray(c["agent_steps"], float)
     end = steps[-1] if end is None else end
@@ -107,8 +108,9 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
         for k in ("paper_return", "disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std", "lr"):
             row[k] = float(np.nanmean(col(k)[m])) if np.isfinite(col(k)[m]).any() else None
         row["episode_length"] = _episode_length(steps[m], col("episodes")[m])
-        gn = col("grad_norm")[m]
-        row["grad_norm_median"] = float(np.nanmedian(gn)) if np.isfinite(gn).any() else None
+        for k in ("grad_norm", "grad_norm_model", "grad_norm_disc"):  # the parts: runs since 2026-12-23 only
+            v = col(k)[m]
+            row[f"{k}_median"] = float(np.nanmedian(v)) if np.isfinite(v).any() else None
         out.append(row)
     return out
 
@@ -218,13 +220,15 @@ def main(argv=None) -> int:
     if a.windows:
         for r in a.runs:
             print(f"{r}\n| agent steps | training return | D acc agent / expert | both >= {SATURATED} | "
-                  f"D reward | policy std | lr | episode length | grad norm (median) |\n" + "|---" * 9 + "|")
+                  f"D reward | policy std | lr | episode length | grad norm (median) | model / D grad norm (median) |\n"
+                  + "|---" * 10 + "|")
             for w in windows(r, int(a.windows), int(a.start), None if a.end is None else int(a.end)):
                 print(f"| {w['from'] / 1e6:.2f}-{w['to'] / 1e6:.2f}M | {_fmt(w['paper_return'])} | "
                       f"{_fmt(w['disc_acc_agent'], 2)} / {_fmt(w['disc_acc_expert'], 2)} | {_fmt(w['saturated_share'], 2)} | "
                       f"{_fmt(w['gail_reward'], 2)} | {_fmt(w['policy_std'], 2)} | "
                       f"{'-' if w['lr'] is None else format(w['lr'], '.1e')} | {_fmt(w['episode_length'])} | "
-                      f"{_fmt(w['grad_norm_median'], 1)} |")
+                      f"{_fmt(w['grad_norm_median'], 1)} | "
+                      f"{_fmt(w['grad_norm_model_median'], 2)} / {_fmt(w['grad_norm_disc_median'], 2)} |")
         return 0
     rows = [run_diagnostics(r) for r in a.runs]
     print(json.dumps(rows, indent=2 if not a.json else None))
