@@ -108,7 +108,7 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
         for k in ("paper_return", "disc_acc_agent", "disc_acc_expert", "gail_reward", "policy_std", "lr"):
             row[k] = float(np.nanmean(col(k)[m])) if np.isfinite(col(k)[m]).any() else None
         row["episode_length"] = _episode_length(steps[m], col("episodes")[m])
-        for k in ("grad_norm", "grad_norm_model", "grad_norm_disc"):  # the parts: runs since 2026-12-23 only
+        for k in ("grad_norm", "grad_norm_model", "grad_norm_disc"):  # the parts: logged from commit 08bf42d on
             v = col(k)[m]
             row[f"{k}_median"] = float(np.nanmedian(v)) if np.isfinite(v).any() else None
         out.append(row)
