@@ -15,6 +15,7 @@ import numpy as np
 
 
 def run(task: str, updates: int, algo: str, sets: list[str] = ()) -> dict:
+    # imported here, not above: --compare reads two JSON files and needs neither torch nor the trainer
     import torch
 
     from bmil.algos.presets import make_config, override

@@ -3,22 +3,29 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
 
+from bmil.algos.cli import add_commands as add_algo_commands
+from bmil.algos.trainer import NonFiniteError
+from bmil.data.minari_io import export_minari, import_minari
+from bmil.envs import TASKS, check_task, make_env, observation_info, parse_task, task_mask
+from bmil.experiments.cli import add_commands as add_experiment_commands
+from bmil.experts.demos import load_or_record_demos
+from bmil.experts.train import ExpertConfig, default_config, evaluate_policy, expert_dir, ship_expert, train_expert
+from bmil.policies import record_demos, resolve_policy
+from bmil.utils.io import _default, read_json
+
 
 def _print_json(obj) -> None:
-    from bmil.utils.io import _default
-
     print(json.dumps(obj, indent=2, default=_default))
 
 
 # ---------------------------------------------------------------- tasks
 def describe_task(task: str) -> dict:
     """What bmil makes of a task name: its base task, observation blocks, view and spec data."""
-    from bmil.envs import check_task, make_env, observation_info, parse_task, task_mask
-
     spec = check_task(task)
     _, view = parse_task(task)
     info = observation_info(task)
@@ -61,8 +68,6 @@ def cmd_tasks(args) -> None:
         for k, v in rows:
             print(f"{k:15s} {v}")
         return
-    from bmil.envs import TASKS, observation_info, task_mask
-
     rows = []
     for name, spec in TASKS.items():
         rows.append({"task": name, "v2_full": spec.v2_full, "v2_partial": spec.v2_partial,
@@ -79,11 +84,6 @@ def cmd_tasks(args) -> None:
 
 # ---------------------------------------------------------------- experts
 def cmd_expert_train(args) -> None:
-    import dataclasses
-
-    from bmil.envs import parse_task
-    from bmil.experts.train import ExpertConfig, default_config, ship_expert, train_expert
-
     spec, view = parse_task(args.task)
     if args.ship and not spec.suite:  # refused now, not after hours of training
         raise ValueError(f"--ship writes into the installed package, for the suite's tasks only; "
@@ -112,9 +112,6 @@ def cmd_expert_train(args) -> None:
 
 
 def cmd_expert_eval(args) -> None:
-    from bmil.experts.train import evaluate_policy
-    from bmil.policies import resolve_policy
-
     loaded = resolve_policy(args.policy, args.task, args.algo)
     res = evaluate_policy(loaded.policy, loaded.task, args.episodes, seed=args.seed)
     committed = loaded.metadata.get("expert_return") if args.policy is None else None  # the shipped table's number
@@ -128,10 +125,6 @@ def cmd_expert_eval(args) -> None:
 
 def cmd_expert_table(args) -> None:
     """The committed table of shipped experts (from their expert.json) against the paper's levels."""
-    from bmil.envs import TASKS
-    from bmil.experts.train import expert_dir
-    from bmil.utils.io import read_json
-
     lines = ["| task | algo | train steps | return (20 episodes) | paper expert level | meets it | commit |",
              "|---|---|---|---|---|---|---|"]
     for name, spec in TASKS.items():
@@ -151,23 +144,17 @@ def cmd_expert_table(args) -> None:
 
 
 def cmd_expert_ship(args) -> None:
-    from bmil.experts.train import ship_expert
-
     print(f"shipped to {ship_expert(args.task, args.run)}")
 
 
 # ---------------------------------------------------------------- demos
 def cmd_demos_record(args) -> None:
-    from bmil.policies import record_demos
-
     actions = {} if args.deterministic is None else {"deterministic": args.deterministic}  # else the library's default
     record_demos(args.task, policy=args.policy, episodes=args.episodes, seed=args.seed, out=args.out, ship=args.ship,
                  algo=args.algo, storage=args.storage, **actions)
 
 
 def cmd_demos_info(args) -> None:
-    from bmil.experts.demos import load_or_record_demos
-
     d = load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions)
     info = d.info(args.task)
     if args.json:
@@ -178,16 +165,11 @@ def cmd_demos_info(args) -> None:
 
 
 def cmd_demos_export(args) -> None:
-    from bmil.data.minari_io import export_minari
-    from bmil.experts.demos import load_or_record_demos
-
     ds = export_minari(load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions), args.dataset_id)
     print(f"wrote Minari dataset {ds.spec.dataset_id} ({ds.total_episodes} episodes)")
 
 
 def cmd_demos_import(args) -> None:
-    from bmil.data.minari_io import import_minari
-
     d = import_minari(args.dataset_id, args.task, clip_actions=args.clip_actions)
     d.save(args.out)
     print(f"imported {d.num_episodes} episodes ({d.num_steps} steps) of {d.metadata['task']} -> {args.out} "
@@ -280,10 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--clip-actions", action="store_true", help=clip_help)
     s.set_defaults(func=cmd_demos_import)
 
-    from bmil.algos.cli import add_commands
-    from bmil.experiments.cli import add_commands as add_experiment_commands
-
-    add_commands(sub)
+    add_algo_commands(sub)
     add_experiment_commands(sub)
     return p
 
@@ -295,11 +274,7 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"bmil: error: {e}", file=sys.stderr)
         return 2
-    except RuntimeError as e:
-        from bmil.algos.trainer import NonFiniteError
-
-        if not isinstance(e, NonFiniteError):
-            raise
+    except NonFiniteError as e:
         print(f"bmil: training stopped: {e}", file=sys.stderr)
         return 3
     return 0

@@ -264,6 +264,7 @@ def test_a_gap_run_with_unreadable_metrics_shows_its_summary_and_is_named(tmp_pa
 def test_both_files_name_the_commit_read_before_the_report_wrote_anything(tmp_path, monkeypatch):
     """The report's own files make a checkout dirty: the commit both headers give is the one read
     before the first was written (a fake git that turns dirty after its first answer)."""
+    import bmil.experiments.cli as cli
     import bmil.experiments.paper_tables as pt
     import bmil.experiments.report as rp
     import bmil.utils.io as io
@@ -274,7 +275,7 @@ def test_both_files_name_the_commit_read_before_the_report_wrote_anything(tmp_pa
         calls.append(1)
         return "c0ffee" if len(calls) == 1 else "c0ffee-dirty"
 
-    for mod in (io, rp, pt):
+    for mod in (io, cli, rp, pt):
         monkeypatch.setattr(mod, "git_commit", fake_commit)
     _run(tmp_path / "grid", "bmil", "Hopper-P", 0, 2000)
     assert main(["report", str(tmp_path / "grid"), "--out", str(tmp_path / "out"), "--paper-tables"]) == 0

@@ -4,7 +4,7 @@ Each member is a full :class:`~bmil.algos.trainer.Trainer` of its own seed: its 
 random-number streams, normalisation, expert and replay streams, belief carries, learning-rate
 schedule, evaluations, logs and checkpoints are those of a single-seed run, and it writes the
 same run folder (``.../seed<k>/``). What the population shares is the learning step: the
-members' parameters are stacked along a leading seed axis (``torch.func.stack_module_state``),
+members' parameters are stacked along a leading seed axis (as ``torch.func.stack_module_state`` does),
 the losses of all seeds are one ``torch.func.vmap`` of :class:`~bmil.algos.update.Losses` over
 them, one backward pass gives every seed its own gradient, each seed's gradient norm is clipped
 on its own, and one RMSprop over the stacked tensors is N RMSprops (the update is elementwise).
@@ -26,12 +26,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from torch.func import functional_call, stack_module_state, vmap
+from torch.func import functional_call, vmap
 
 from bmil.algos.carry import BeliefCarry, untracked
 from bmil.algos.config import ConfigError, TrainConfig
 from bmil.algos.trainer import Trainer, _StopOnSignal
-from bmil.algos.update import Losses, NonFiniteError
+from bmil.algos.update import Losses
 from bmil.nets.beliefs import tree_map
 from bmil.utils.lock import FolderLock
 

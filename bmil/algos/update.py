@@ -91,7 +91,7 @@ class Losses(nn.Module):
         on-policy and expert streams (the model's loss)."""
         model, lc, r = self.model, self.cfg.loss, self.cfg.rollout
         c, B = r.rollout_len, r.num_envs
-        ag, ex, both, (lab_ag, lab_ex) = inp["ag"], inp["ex"], inp["both"], inp["labels"]
+        ag, both, (lab_ag, lab_ex) = inp["ag"], inp["both"], inp["labels"]
         agnostic = lc.belief_training == "agnostic"
         # ---- A2C on the belief (task-aware: gradients reach the belief)
         feats = model.features(b[:, :B], ag["obs_in"], detach_belief=agnostic)

@@ -2,13 +2,27 @@
 
 from __future__ import annotations
 
+import csv
+import gzip
+import io
 import json
+import shutil
+import tempfile
+from pathlib import Path
+
+from bmil.algos.policy import BMILPolicy
+from bmil.envs import run_folder
+from bmil.experiments.paper_tables import write_paper_tables
+from bmil.experiments.plots import metrics_file, open_metrics, plot_run
+from bmil.experiments.probe import probe_run
+from bmil.experiments.report import training_settings, write_report
+from bmil.experiments.sweep import (format_progress, parse_seeds, plan, planned, progress, read_plan, split_names,
+                                    sweep)
+from bmil.experiments.video import record_video
+from bmil.utils.io import atomic_write, git_commit, read_json, write_json
 
 
 def cmd_sweep(args) -> None:
-    from bmil.experiments.sweep import (format_progress, parse_seeds, plan, planned, progress, read_plan,
-                                        split_names, sweep)
-
     if args.plan is not None:
         given = [f"--{k}" for k in ("algos", "tasks", "seeds") if getattr(args, k) is not None]
         if given:
@@ -38,10 +52,6 @@ def cmd_sweep(args) -> None:
 
 
 def cmd_report(args) -> None:
-    from bmil.experiments.paper_tables import write_paper_tables
-    from bmil.experiments.report import write_report
-    from bmil.utils.io import git_commit
-
     commit = git_commit()  # before the report's own files change the tree
     print(f"report: {write_report(args.runs, args.out, commit)}")
     if args.paper_tables:
@@ -50,11 +60,6 @@ def cmd_report(args) -> None:
 
 
 def cmd_probe(args) -> None:
-    from pathlib import Path
-
-    from bmil.experiments.probe import probe_run
-    from bmil.utils.io import write_json
-
     res = probe_run(args.run, episodes=args.episodes, alpha=args.alpha, deterministic=args.deterministic)
     if Path(args.run).is_dir():
         write_json(Path(args.run) / "probe.json", res)
@@ -66,8 +71,6 @@ def cmd_probe(args) -> None:
 
 
 def cmd_video(args) -> None:
-    from bmil.experiments.video import record_video
-
     res = record_video(args.run, args.out, episodes=args.episodes, max_steps=args.max_steps, width=args.width,
                        height=args.height, deterministic=args.deterministic)
     print(f"wrote {res['out']}: {res['frames']} frames, returns {res['returns']}")
@@ -84,11 +87,6 @@ def cmd_publish(args) -> None:
     under it whose published copy is missing or has another summary.json, and says what it left:
     a sweep's results are published as they finish by running it again. Every run is checked
     before any is written."""
-    from pathlib import Path
-
-    from bmil.envs import run_folder
-    from bmil.utils.io import read_json
-
     root = Path(args.run)
     batch = root.is_dir() and not (root / "summary.json").exists() and not (root / "config.json").exists()
     if not batch:
@@ -127,11 +125,6 @@ def _check_publish(run, dest, summary):
     """The run's policy, once it is known that ``run`` can be published to ``dest``. Refused before
     anything is written: no metrics, a model that does not load, the copy itself, or the same seed
     trained otherwise."""
-    from bmil.algos.policy import BMILPolicy
-    from bmil.experiments.plots import metrics_file
-    from bmil.experiments.report import training_settings
-    from bmil.utils.io import read_json
-
     if not metrics_file(run).exists():
         raise FileNotFoundError(f"{run} holds no metrics.csv (or metrics.csv.gz): it cannot be published")
     if dest.resolve() == run.resolve():
@@ -146,16 +139,6 @@ def _check_publish(run, dest, summary):
 
 
 def _publish(run, dest, policy) -> None:
-    import csv
-    import gzip
-    import io
-    import shutil
-    import tempfile
-    from pathlib import Path
-
-    from bmil.experiments.plots import metrics_file, open_metrics, plot_run
-    from bmil.utils.io import atomic_write
-
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
     try:
