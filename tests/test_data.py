@@ -2,8 +2,10 @@ import dataclasses
 import json
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
+import minari
 import numpy as np
 import pytest
 import torch
@@ -39,14 +41,31 @@ def test_roundtrip(tmp_path, demos):
 def test_minari_roundtrip(demos):
     from bmil.data.minari_io import export_minari, import_minari
 
-    ds = export_minari(demos, "bmil/test/expert-v0")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = export_minari(demos, "bmil/test/expert-v0", author="A. Researcher", author_email="a@example.org")
     assert ds.total_episodes == 50
+    # what Minari warns of when left out: a contact, and the environment to evaluate on
+    assert not [w for w in caught if "author_email" in str(w.message) or "eval_env" in str(w.message)]
+    meta = minari.load_dataset("bmil/test/expert-v0").storage.metadata
+    assert "a@example.org" in meta["author_email"] and "A. Researcher" in meta["author"]
+    assert meta["eval_env_spec"] == meta["env_spec"]
     back = import_minari("bmil/test/expert-v0")
     assert back.metadata["task"] == TASK
     np.testing.assert_array_equal(back.observations, demos.observations)
     np.testing.assert_array_equal(back.actions, demos.actions)
     np.testing.assert_array_equal(back.episode_lengths, demos.episode_lengths)
     np.testing.assert_array_equal(back.terminations, demos.terminations)
+
+
+def test_minari_export_cli_keeps_author(capsys):
+    from bmil.cli import main
+
+    assert main(["demos", "export", TASK, "--dataset-id", "bmil/cli/expert-v0", "--author", "B. Researcher",
+                 "--author-email", "b@example.org"]) == 0
+    assert "bmil/cli/expert-v0 (50 episodes)" in capsys.readouterr().out
+    meta = minari.load_dataset("bmil/cli/expert-v0").storage.metadata
+    assert "b@example.org" in meta["author_email"] and "B. Researcher" in meta["author"]
 
 
 def _write_modified(demos, path, **changes):

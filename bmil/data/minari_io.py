@@ -18,7 +18,10 @@ def default_dataset_id(task: str) -> str:
     return f"bmil/{parse_task(task)[0].name.replace(':', '-')}/expert-v0"
 
 
-def export_minari(demos: Demonstrations, dataset_id: str | None = None):
+def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: str = "bmil",
+                  author_email: str | None = None):
+    """Write ``demos`` as the local Minari dataset ``dataset_id`` (default: ``bmil/<Task>/expert-v0``).
+    ``author`` and ``author_email`` go into its metadata, as Minari asks of a dataset to be shared."""
     import minari
     from minari.data_collector import EpisodeBuffer
 
@@ -37,7 +40,7 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None):
     ds = minari.create_dataset_from_buffers(
         dataset_id=dataset_id, buffer=buffers, **_minari_env(demos.metadata["env_id"]),
         algorithm_name=demos.metadata.get("expert_algo"),
-        author="bmil", code_permalink="bmil", ref_max_score=float(ret) if ret is not None else None,
+        author=author, author_email=author_email, code_permalink="bmil", ref_max_score=float(ret) if ret is not None else None,
         ref_min_score=0.0 if ret is not None else None,
         description=f"bmil expert demonstrations for {task} (full observation): "
                     + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
@@ -55,7 +58,7 @@ def _minari_env(env_id: str) -> dict:
     env = gym.make(env_id)  # imports a `module:` part, so the registry knows the id
     try:
         env.spec.to_json()
-        return {"env": env.spec}
+        return {"env": env.spec, "eval_env": env.spec}  # evaluated on the task it was recorded on
     except (ValueError, TypeError):
         return {"env": None, "observation_space": env.observation_space, "action_space": env.action_space}
     finally:
