@@ -40,8 +40,8 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: 
     ds = minari.create_dataset_from_buffers(
         dataset_id=dataset_id, buffer=buffers, **_minari_env(demos.metadata["env_id"]),
         algorithm_name=demos.metadata.get("expert_algo"),
-        author=author, author_email=author_email, code_permalink="bmil", ref_max_score=float(ret) if ret is not None else None,
-        ref_min_score=0.0 if ret is not None else None,
+        author=author, author_email=author_email, code_permalink="bmil",
+        ref_max_score=float(ret) if ret is not None else None, ref_min_score=0.0 if ret is not None else None,
         description=f"bmil expert demonstrations for {task} (full observation): "
                     + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
     # The task's own name, `module:EnvId` included, which Minari's env_spec cannot carry.
