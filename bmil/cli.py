@@ -165,8 +165,9 @@ def cmd_demos_info(args) -> None:
 
 
 def cmd_demos_export(args) -> None:
+    given = {k: v for k, v in (("author", args.author), ("author_email", args.author_email)) if v is not None}
     ds = export_minari(load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions), args.dataset_id,
-                       author=args.author, author_email=args.author_email)
+                       **given)  # else the library's defaults
     print(f"wrote Minari dataset {ds.spec.dataset_id} ({ds.total_episodes} episodes)")
 
 
@@ -254,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("task")
     s.add_argument("--path", default=None)
     s.add_argument("--dataset-id", default=None)
-    s.add_argument("--author", default="bmil", help="the dataset's author, kept in its Minari metadata")
+    s.add_argument("--author", default=None, help="the dataset's author, kept in its Minari metadata "
+                                                  "(default: export_minari's)")
     s.add_argument("--author-email", default=None, help="a contact for the dataset (Minari warns without one)")
     s.add_argument("--clip-actions", action="store_true", help=clip_help)
     s.set_defaults(func=cmd_demos_export)
