@@ -10,7 +10,7 @@ import sys
 
 from bmil.algos.cli import add_commands as add_algo_commands
 from bmil.algos.trainer import NonFiniteError
-from bmil.data.minari_io import export_minari, import_minari
+from bmil.data.minari_io import check_reference, export_minari, import_minari
 from bmil.envs import TASKS, check_task, make_env, observation_info, parse_task, task_mask
 from bmil.experiments.cli import add_commands as add_experiment_commands
 from bmil.experts.demos import load_or_record_demos
@@ -165,10 +165,19 @@ def cmd_demos_info(args) -> None:
 
 
 def cmd_demos_export(args) -> None:
-    given = {k: v for k, v in (("author", args.author), ("author_email", args.author_email)) if v is not None}
-    ds = export_minari(load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions), args.dataset_id,
-                       **given)  # else the library's defaults
-    print(f"wrote Minari dataset {ds.spec.dataset_id} ({ds.total_episodes} episodes)")
+    given = {k: v for k, v in (("author", args.author), ("author_email", args.author_email),
+                               ("ref_min_score", args.ref_min_score), ("ref_episodes", args.ref_episodes))
+             if v is not None}  # else the library's defaults
+    check_reference(args.ref_min_score, args.ref_episodes)  # before any recording
+    demos = load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions)
+    if args.ref_min_score is None and demos.metadata.get("expert_return") is not None:
+        print("Minari measures a uniform-random policy's return for ref_min_score first "
+              "(--ref-min-score skips it, --ref-episodes sets how long)", flush=True)
+    ds = export_minari(demos, args.dataset_id, **given)
+    meta = ds.storage.metadata
+    refs = (f"; reference scores: random {meta['ref_min_score']:.1f}, expert {meta['ref_max_score']:.1f}"
+            if meta.get("ref_max_score") is not None else "")
+    print(f"wrote Minari dataset {ds.spec.dataset_id} ({ds.total_episodes} episodes{refs})")
 
 
 def cmd_demos_import(args) -> None:
@@ -258,6 +267,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--author", default=None, help="the dataset's author, kept in its Minari metadata "
                                                   "(default: export_minari's)")
     s.add_argument("--author-email", default=None, help="a contact for the dataset (Minari warns without one)")
+    s.add_argument("--ref-min-score", type=float, default=None,
+                   help="the return that minari.get_normalized_score maps to 0 (default: a uniform-random "
+                        "policy's mean, which Minari measures on the task)")
+    s.add_argument("--ref-episodes", type=int, default=None,
+                   help="episodes of that random policy (default: export_minari's 100)")
     s.add_argument("--clip-actions", action="store_true", help=clip_help)
     s.set_defaults(func=cmd_demos_export)
     s = des.add_parser("import", help="read a local Minari dataset into a bmil dataset file")

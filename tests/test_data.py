@@ -43,13 +43,18 @@ def test_minari_roundtrip(demos):
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        ds = export_minari(demos, "bmil/test/expert-v0", author="A. Researcher", author_email="a@example.org")
+        ds = export_minari(demos, "bmil/test/expert-v0", author="A. Researcher", author_email="a@example.org",
+                           ref_episodes=10)
     assert ds.total_episodes == 50
     # what Minari warns of when left out: a contact, and the environment to evaluate on
     assert not [w for w in caught if "author_email" in str(w.message) or "eval_env" in str(w.message)]
     meta = minari.load_dataset("bmil/test/expert-v0").storage.metadata
     assert "a@example.org" in meta["author_email"] and "A. Researcher" in meta["author"]
     assert meta["eval_env_spec"] == meta["env_spec"]
+    # D4RL's reference scores: the expert's return and a random policy's, measured on the task
+    # (InvertedPendulum pays 1 per step, so a random policy earns a few units, not 0)
+    assert meta["ref_max_score"] == pytest.approx(demos.metadata["expert_return"])
+    assert meta["num_episodes_average_score"] == 10 and 0 < meta["ref_min_score"] < 0.05 * meta["ref_max_score"]
     back = import_minari("bmil/test/expert-v0")
     assert back.metadata["task"] == TASK
     np.testing.assert_array_equal(back.observations, demos.observations)
@@ -62,10 +67,23 @@ def test_minari_export_cli_keeps_author(capsys):
     from bmil.cli import main
 
     assert main(["demos", "export", TASK, "--dataset-id", "bmil/cli/expert-v0", "--author", "B. Researcher",
-                 "--author-email", "b@example.org"]) == 0
-    assert "bmil/cli/expert-v0 (50 episodes)" in capsys.readouterr().out
+                 "--author-email", "b@example.org", "--ref-min-score", "3.5"]) == 0
+    out = capsys.readouterr().out
+    assert "bmil/cli/expert-v0 (50 episodes; reference scores: random 3.5, expert" in out
+    assert "measures" not in out  # a given score is not measured
     meta = minari.load_dataset("bmil/cli/expert-v0").storage.metadata
     assert "b@example.org" in meta["author_email"] and "B. Researcher" in meta["author"]
+    assert meta["ref_min_score"] == 3.5
+
+
+@pytest.mark.parametrize("flag, value", [("--ref-episodes", "0"), ("--ref-min-score", "nan")])
+def test_minari_export_rejects_bad_reference(capsys, flag, value):
+    from bmil.cli import main
+
+    assert main(["demos", "export", TASK, "--dataset-id", "bmil/bad-ref/expert-v0", flag, value]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bmil: error: ref_") and ("positive integer" in err or "finite number" in err)
+    assert "bmil/bad-ref/expert-v0" not in minari.list_local_datasets()
 
 
 def _write_modified(demos, path, **changes):

@@ -18,10 +18,25 @@ def default_dataset_id(task: str) -> str:
     return f"bmil/{parse_task(task)[0].name.replace(':', '-')}/expert-v0"
 
 
+def check_reference(ref_min_score: float | None = None, ref_episodes: int | None = None) -> None:
+    """Reject reference-score arguments that Minari would store or loop over unchecked (None: not given)."""
+    if ref_min_score is not None and not np.isfinite(ref_min_score):
+        raise ValueError(f"ref_min_score must be a finite number, got {ref_min_score!r}")
+    if ref_episodes is not None and (isinstance(ref_episodes, bool) or not isinstance(ref_episodes, int)
+                                     or ref_episodes < 1):
+        raise ValueError(f"ref_episodes must be a positive integer, got {ref_episodes!r}")
+
+
 def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: str = "bmil",
-                  author_email: str | None = None):
+                  author_email: str | None = None, ref_min_score: float | None = None, ref_episodes: int = 100):
     """Write ``demos`` as the local Minari dataset ``dataset_id`` (default: ``bmil/<Task>/expert-v0``).
-    ``author`` and ``author_email`` go into its metadata, as Minari asks of a dataset to be shared."""
+    ``author`` and ``author_email`` go into its metadata, as Minari asks of a dataset to be shared.
+
+    The reference scores behind ``minari.get_normalized_score`` are the expert's mean return and,
+    as in D4RL, a uniform-random policy's: unless ``ref_min_score`` is given, Minari measures it
+    over ``ref_episodes`` episodes of the recording task (about 100k steps on HalfCheetah). A task
+    whose spec Minari cannot store gets no reference scores."""
+    check_reference(ref_min_score, ref_episodes)
     import minari
     from minari.data_collector import EpisodeBuffer
 
@@ -41,7 +56,8 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: 
         dataset_id=dataset_id, buffer=buffers, **_minari_env(demos.metadata["env_id"]),
         algorithm_name=demos.metadata.get("expert_algo"),
         author=author, author_email=author_email, code_permalink="bmil",
-        ref_max_score=float(ret) if ret is not None else None, ref_min_score=0.0 if ret is not None else None,
+        ref_max_score=float(ret) if ret is not None else None, ref_min_score=ref_min_score,
+        num_episodes_average_score=ref_episodes,
         description=f"bmil expert demonstrations for {task} (full observation): "
                     + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
     # The task's own name, `module:EnvId` included, which Minari's env_spec cannot carry.
