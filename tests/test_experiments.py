@@ -411,3 +411,21 @@ def test_diagnostics_name_the_seed_of_a_run_still_going(finished_run, tmp_path, 
     seed = json.loads((finished_run / "config.json").read_text())["config"]["seed"]
     assert diagnostics(["--markdown", f"x={going.parent}"]) == 0
     assert f"| x | {seed} | " in capsys.readouterr().out and seed != 3
+
+
+def test_windows_measure_the_clip_at_the_runs_own_max_grad_norm(tmp_path, capsys):
+    """The clip's share and median factor per window come from the logged pre-clip norm and the
+    run's loss.max_grad_norm (config.json), the default's where a run has no config."""
+    from bmil.experiments.diagnostics import main as diagnostics, windows
+    norms = [0.25, 1.0, 2.0, 0.4, 0.1, 0.1, 0.1, 0.1]  # window 0: two of four scaled, by 0.5 and 0.25
+    with (tmp_path / "metrics.csv").open("w") as f:
+        f.write("update,agent_steps,episodes,grad_norm\n"
+                + "".join(f"{i},{100 * i},{i},{g}\n" for i, g in enumerate(norms)))
+    w = windows(tmp_path, 400)
+    assert [x["clip_share"] for x in w] == [0.5, 0.0]
+    assert w[0]["clip_factor_median"] == pytest.approx(0.75, abs=1e-5) and w[1]["clip_factor_median"] == 1.0
+    (tmp_path / "config.json").write_text(json.dumps({"config": {"loss": {"max_grad_norm": 1.5}}}))
+    w = windows(tmp_path, 400)
+    assert w[0]["clip_share"] == 0.25 and w[0]["clip_factor_median"] == 1.0  # only 2.0 is above 1.5
+    assert diagnostics([str(tmp_path), "--windows", "400"]) == 0
+    assert "| 0.25 (1.000) |" in capsys.readouterr().out

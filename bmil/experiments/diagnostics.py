@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bmil.algos.config import LossConfig
 from bmil.experiments.plots import _read, band, finite_series, metrics_file
 from bmil.utils.io import read_json
 
@@ -88,13 +89,27 @@ def _episode_length(steps: np.ndarray, episodes: np.ndarray) -> float | None:
     return float((steps[-1] - steps[0]) / (episodes[-1] - episodes[0])) if episodes[-1] > episodes[0] else None
 
 
+def clip_factor(grad_norm, max_norm: float) -> np.ndarray:
+    """The factor ``clip_grad_norm_`` scaled each logged update's gradients by, from the norm it
+    logged before clipping (torch's own formula, with its 1e-6)."""
+    return np.minimum(1.0, max_norm / (np.asarray(grad_norm, float) + 1e-6))
+
+
+def _max_grad_norm(run: Path) -> float:
+    cfg = read_json(run / "config.json").get("config", {}) if (run / "config.json").exists() else {}
+    return float(cfg.get("loss", {}).get("max_grad_norm", LossConfig.max_grad_norm))
+
+
 def windows(run: str | Path, width: int, start: int = 0, end: int | None = None) -> list[dict]:
     """Per window of ``width`` agent steps: the means of the training return (the paper's metric), D's
     accuracies and reward, the policy's std and the learning rate, the share of logged updates with D
-    saturated, the mean length of the episodes that ended in it (``_episode_length``) and the median
-    (clipped-before) gradient norms, joint and of the model and D apart; where a run's swings come from
-    shows here."""
+    saturated, the mean length of the episodes that ended in it (``_episode_length``), the median
+    (clipped-before) gradient norms, joint and of the model and D apart, and how much the clip at the
+    run's ``loss.max_grad_norm`` scaled them (the share of updates scaled, the median factor); where a
+    run's swings come from shows here."""
+    run = Path(run)
     c = _read(metrics_file(run))
+    max_norm = _max_grad_norm(run)
     steps = np.asarray(c["agent_steps"], float)
     end = steps[-1] if end is None else end
     col = lambda k: np.asarray(c[k], float) if k in c else np.full(len(steps), np.nan)
@@ -111,6 +126,11 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
         for k in ("grad_norm", "grad_norm_model", "grad_norm_disc"):  # the parts: logged from commit 08bf42d on
             v = col(k)[m]
             row[f"{k}_median"] = float(np.nanmedian(v)) if np.isfinite(v).any() else None
+        g = col("grad_norm")[m]
+        g = g[np.isfinite(g)]
+        f = clip_factor(g, max_norm)
+        row["clip_share"] = float((f < 1).mean()) if len(f) else None
+        row["clip_factor_median"] = float(np.median(f)) if len(f) else None
         out.append(row)
     return out
 
@@ -220,15 +240,16 @@ def main(argv=None) -> int:
     if a.windows:
         for r in a.runs:
             print(f"{r}\n| agent steps | training return | D acc agent / expert | both >= {SATURATED} | "
-                  f"D reward | policy std | lr | episode length | grad norm (median) | model / D grad norm (median) |\n"
-                  + "|---" * 10 + "|")
+                  f"D reward | policy std | lr | episode length | grad norm (median) | model / D grad norm (median) | "
+                  f"clipped: share (median factor) |\n" + "|---" * 11 + "|")
             for w in windows(r, int(a.windows), int(a.start), None if a.end is None else int(a.end)):
                 print(f"| {w['from'] / 1e6:.2f}-{w['to'] / 1e6:.2f}M | {_fmt(w['paper_return'])} | "
                       f"{_fmt(w['disc_acc_agent'], 2)} / {_fmt(w['disc_acc_expert'], 2)} | {_fmt(w['saturated_share'], 2)} | "
                       f"{_fmt(w['gail_reward'], 2)} | {_fmt(w['policy_std'], 2)} | "
                       f"{'-' if w['lr'] is None else format(w['lr'], '.1e')} | {_fmt(w['episode_length'])} | "
                       f"{_fmt(w['grad_norm_median'], 1)} | "
-                      f"{_fmt(w['grad_norm_model_median'], 2)} / {_fmt(w['grad_norm_disc_median'], 2)} |")
+                      f"{_fmt(w['grad_norm_model_median'], 2)} / {_fmt(w['grad_norm_disc_median'], 2)} | "
+                      f"{_fmt(w['clip_share'], 2)} ({_fmt(w['clip_factor_median'], 3)}) |")
         return 0
     rows = [run_diagnostics(r) for r in a.runs]
     print(json.dumps(rows, indent=2 if not a.json else None))
