@@ -31,6 +31,11 @@ def saturated(acc_agent, acc_expert) -> np.ndarray:
     return (np.asarray(acc_agent, float) >= lo) & (np.asarray(acc_expert, float) >= lo)
 
 
+def _run_config(run: Path) -> dict:
+    """The config a run folder saved (``config.json``'s "config"), or {} where it has none."""
+    return read_json(run / "config.json").get("config", {}) if (run / "config.json").exists() else {}
+
+
 def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     """Figures of a run folder (metrics.csv, and summary.json when finished). ``late_from``: the
     fraction of the run after which evaluations count as late (for their spread)."""
@@ -39,7 +44,7 @@ def run_diagnostics(run: str | Path, late_from: float = 0.5) -> dict:
     steps = np.asarray(c["agent_steps"])
     total = steps[-1] if len(steps) else 0
     out = {"run": str(run), "agent_steps": int(total)}
-    seed = read_json(run / "config.json").get("config", {}).get("seed") if (run / "config.json").exists() else None
+    seed = _run_config(run).get("seed")
     if seed is not None:  # a run still going has its seed here only
         out["seed"] = seed
     s = read_json(run / "summary.json") if (run / "summary.json").exists() else None
@@ -95,11 +100,6 @@ def clip_factor(grad_norm, max_norm: float) -> np.ndarray:
     return np.minimum(1.0, max_norm / (np.asarray(grad_norm, float) + 1e-6))
 
 
-def _max_grad_norm(run: Path) -> float:
-    cfg = read_json(run / "config.json").get("config", {}) if (run / "config.json").exists() else {}
-    return float(cfg.get("loss", {}).get("max_grad_norm", LossConfig.max_grad_norm))
-
-
 def windows(run: str | Path, width: int, start: int = 0, end: int | None = None) -> list[dict]:
     """Per window of ``width`` agent steps: the means of the training return (the paper's metric), D's
     accuracies and reward, the policy's std and the learning rate, the share of logged updates with D
@@ -109,7 +109,7 @@ def windows(run: str | Path, width: int, start: int = 0, end: int | None = None)
     run's swings come from shows here."""
     run = Path(run)
     c = _read(metrics_file(run))
-    max_norm = _max_grad_norm(run)
+    max_norm = float(_run_config(run).get("loss", {}).get("max_grad_norm", LossConfig.max_grad_norm))
     steps = np.asarray(c["agent_steps"], float)
     end = steps[-1] if end is None else end
     col = lambda k: np.asarray(c[k], float) if k in c else np.full(len(steps), np.nan)
