@@ -133,7 +133,8 @@ def test_format_version_must_be_a_known_integer(ip, tmp_path, version, shown):
 def test_minari_import_checks_actions(ip, capsys):
     from bmil.data.minari_io import export_minari
 
-    export_minari(dataclasses.replace(ip, actions=ip.actions * 5).select(range(3)), "bmil/bad/expert-v0")
+    export_minari(dataclasses.replace(ip, actions=ip.actions * 5).select(range(3)), "bmil/bad/expert-v0",
+                  author_email="test@example.org")
     out = os.path.join(os.environ["BMIL_CACHE"], "imported.npz")
     assert main(["demos", "import", "bmil/bad/expert-v0", "--out", out]) == 2
     assert "Minari dataset bmil/bad/expert-v0: action 0 at episode" in capsys.readouterr().err
