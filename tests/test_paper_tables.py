@@ -130,6 +130,13 @@ def test_the_aggregate_prefers_fewer_tasks_with_two_seeds_to_more_with_one(tmp_p
         _run(tmp_path, algo, "Humanoid-P", 1, 1100)
     agg = write_paper_tables([tmp_path], tmp_path / "tables2", "cmd").read_text().split("## Aggregate")[1]
     assert "Over the 6 tasks bmil, gail all have two or more runs on (" in agg
+    assert "runs not counted" not in agg
+    # a third seed on one task waits for the others: not counted, and said so
+    _run(tmp_path, "bmil", "Hopper-P", 2, 5000)
+    agg3 = write_paper_tables([tmp_path], tmp_path / "tables3", "cmd").read_text().split("## Aggregate")[1]
+    assert "| bmil | 2 |" in agg3 and "lowest seeds first; runs not counted here: bmil 1." in agg3
+    row = lambda text: next(line for line in text.splitlines() if line.startswith("| bmil | 2 |"))
+    assert row(agg3) == row(agg)
 
 
 def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):

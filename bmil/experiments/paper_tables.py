@@ -241,6 +241,11 @@ def _iqm(scores: dict, out: Path) -> list[str]:
              "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
     lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | {interval_text(cis[a][0][0], cis[a][1][0], seeds[a])} |"
               for a in algos]
+    # rliable scores a runs x tasks matrix, so a method's later seeds on tasks where it has more wait
+    cut = [f"{a} {n}" for a in algos if (n := sum(len(scores[a][t]) - seeds[a] for t in tasks))]
+    if cut:
+        lines += ["", "Each method counts as many runs on every task as it has on its fewest (rliable scores a "
+                  f"runs x tasks matrix), its lowest seeds first; runs not counted here: {', '.join(cut)}."]
     few = [f"{a} (runs on {', '.join(names[t] for t in ran[a])})" for a in ran if a not in algos]
     return lines + (["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
                     if few else [])
