@@ -137,6 +137,8 @@ def test_the_aggregate_prefers_fewer_tasks_with_two_seeds_to_more_with_one(tmp_p
     assert "| bmil | 2 |" in agg3 and "lowest seeds first; runs not counted here: bmil 1." in agg3
     row = lambda text: next(line for line in text.splitlines() if line.startswith("| bmil | 2 |"))
     assert row(agg3) == row(agg)
+    rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
+    assert "Runs not counted here: bmil 1." in rep
 
 
 def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):

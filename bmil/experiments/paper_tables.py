@@ -25,7 +25,7 @@ from bmil.algos.config import RunConfig
 from bmil.envs import TASKS, parse_task
 from bmil.experiments.diagnostics import run_diagnostics
 from bmil.experiments.plots import band, finite_series
-from bmil.experiments.report import _metrics, collect, interval_estimates, interval_text, shared_block
+from bmil.experiments.report import _metrics, collect, interval_estimates, interval_text, shared_block, uncounted
 from bmil.utils.io import git_commit
 
 # the paper's row order and names
@@ -241,9 +241,7 @@ def _iqm(scores: dict, out: Path) -> list[str]:
              "| method | seeds per task | IQM | 95% CI |", "|---|---|---|---|"]
     lines += [f"| {a} | {seeds[a]} | {points[a][0]:.2f} | {interval_text(cis[a][0][0], cis[a][1][0], seeds[a])} |"
               for a in algos]
-    # rliable scores a runs x tasks matrix, so a method's later seeds on tasks where it has more wait
-    cut = [f"{a} {n}" for a in algos if (n := sum(len(scores[a][t]) - seeds[a] for t in tasks))]
-    if cut:
+    if cut := uncounted(scores, tasks, seeds):
         lines += ["", "Each method counts as many runs on every task as it has on its fewest (rliable scores a "
                   f"runs x tasks matrix), its lowest seeds first; runs not counted here: {', '.join(cut)}."]
     few = [f"{a} (runs on {', '.join(names[t] for t in ran[a])})" for a in ran if a not in algos]

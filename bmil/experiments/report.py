@@ -425,6 +425,12 @@ def shared_block(scores: dict, tasks: list) -> tuple | None:
     return None
 
 
+def uncounted(scores: dict, tasks: list, per_task: dict) -> list[str]:
+    """"method n" for each method of a `shared_block` block with n finished runs on its tasks that the
+    aggregate does not count: rliable scores a runs x tasks matrix, so runs beyond a method's fewest wait."""
+    return [f"{a} {n}" for a in per_task if (n := sum(len(scores[a][t]) - per_task[a] for t in tasks))]
+
+
 def _aggregate(finals, tasks, algos, out: Path):
     """rliable interval estimates of expert-normalized final scores over the tasks of `shared_block`."""
     tasks = [t for t in tasks if _normalizable(finals, t)]
@@ -456,7 +462,7 @@ def _aggregate(finals, tasks, algos, out: Path):
     rows = {a: {m: (float(points[a][i]), float(cis[a][0][i]), float(cis[a][1][i])) for i, m in enumerate(funcs)}
             for a in members}
     left = [a for a in algos if a not in members and any(len(v) for v in scores[a].values())]
-    return rows, per_task, path, tasks, min_runs, left
+    return rows, per_task, path, tasks, min_runs, left, uncounted(scores, tasks, per_task)
 
 
 def interval_text(lo: float, hi: float, runs_per_task: int) -> str:
@@ -534,7 +540,7 @@ def write_report(paths: list[str | Path], out: str | Path, commit: str | None = 
         lines += ["Skipped: the aggregate needs at least 3 runs of a method on the tasks it shares with the others.",
                   ""]
     else:
-        rows, per_task, agg, shared, min_runs, left = aggregate
+        rows, per_task, agg, shared, min_runs, left, cut = aggregate
         lines += [f"Expert-normalized final scores over the {len(shared)} task{'s' if len(shared) > 1 else ''} where "
                   f"{', '.join(rows)} {'all have' if len(rows) > 1 else 'has'} {'two or more ' if min_runs > 1 else ''}"
                   f"runs ({', '.join(shared)}), each method with as many runs per task as its fewest on them, with 95% "
@@ -543,6 +549,8 @@ def write_report(paths: list[str | Path], out: str | Path, commit: str | None = 
         for a, m in rows.items():
             lines.append(f"| {a} | {per_task[a]} | " + " | ".join(f"{p:.2f} {interval_text(lo, hi, per_task[a])}"
                                                                 for p, lo, hi in m.values()) + " |")
+        if cut:
+            lines += ["", f"Runs not counted here: {', '.join(cut)}."]
         if left:
             lines += ["", f"Left out, with too few runs on those tasks: {', '.join(left)}."]
         lines += ["", f"![aggregate]({agg.name})", ""]
