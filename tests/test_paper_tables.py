@@ -141,6 +141,21 @@ def test_the_aggregate_prefers_fewer_tasks_with_two_seeds_to_more_with_one(tmp_p
     assert "Runs not counted here: bmil 1." in rep
 
 
+def test_the_aggregates_count_the_lowest_seeds_not_the_first_folders(tmp_path):
+    """seed10's and seed11's folders sort before seed2's; both aggregates count seeds 2 and 10."""
+    for root, seeds in ((tmp_path / "all", (2, 10, 11)), (tmp_path / "low", (2, 10))):
+        for seed, v in zip(seeds, (1000, 2000, 3000)):
+            _run(root, "bmil", "Hopper-P", seed, v)
+        for seed in (0, 1):
+            _run(root, "bmil", "Walker2d-P", seed, 2500 + 100 * seed)
+    line = lambda text, head: next(x for x in text.split(head)[1].splitlines() if x.startswith("| bmil | 2 |"))
+    for write, head in ((lambda r, o: write_report([r], o), "## Aggregate over tasks"),
+                        (lambda r, o: write_paper_tables([r], o, "cmd"), "## Aggregate")):
+        got = write(tmp_path / "all", tmp_path / "out-all").read_text()
+        assert "runs not counted here: bmil 1." in got.lower()
+        assert line(got, head) == line(write(tmp_path / "low", tmp_path / "out-low").read_text(), head)
+
+
 def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):
     """No method's own task set is shared by the others, but the three share two tasks."""
     for algo, third in (("bmil", "Walker2d-P"), ("gail-rf", "Ant-P"), ("gail", "HalfCheetah-P")):

@@ -252,8 +252,9 @@ def _own_dataset(config: dict) -> bool:
 
 
 def _finals(runs):
+    """Each cell's finished summaries, by seed: the aggregate counts a cell's lowest seeds first."""
     by = defaultdict(list)
-    for r in runs:
+    for r in sorted(runs, key=lambda r: r["seed"]):
         if r["summary"] is not None:
             by[(r["task"], r["algo"])].append(r["summary"])
     return by
