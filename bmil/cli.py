@@ -170,7 +170,7 @@ def cmd_demos_export(args) -> None:
              if v is not None}  # else the library's defaults
     check_reference(args.ref_min_score, args.ref_episodes)  # before any recording
     demos = load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions)
-    if args.ref_min_score is None and demos.metadata.get("expert_return") is not None:
+    if args.ref_min_score is None:
         print("Minari measures a uniform-random policy's return for ref_min_score first, where it can store "
               "the task's spec (--ref-min-score skips it, --ref-episodes sets how long)", flush=True)
     ds = export_minari(demos, args.dataset_id, **given)

@@ -41,6 +41,8 @@ def test_roundtrip(tmp_path, demos):
 def test_minari_roundtrip(demos):
     from bmil.data.minari_io import export_minari, import_minari
 
+    # an expert evaluated apart from its recorded episodes: the dataset's own mean is the reference
+    demos = dataclasses.replace(demos, metadata={**demos.metadata, "expert_return": demos.metadata["expert_return"] + 50})
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         ds = export_minari(demos, "bmil/test/expert-v0", author="A. Researcher", author_email="a@example.org",
@@ -51,12 +53,13 @@ def test_minari_roundtrip(demos):
     meta = minari.load_dataset("bmil/test/expert-v0").storage.metadata
     assert "a@example.org" in meta["author_email"] and "A. Researcher" in meta["author"]
     assert meta["eval_env_spec"] == meta["env_spec"]
-    # D4RL's reference scores: the expert's return and a random policy's, measured on the task
-    # (InvertedPendulum pays 1 per step, so a random policy earns a few units, not 0)
-    assert meta["ref_max_score"] == pytest.approx(demos.metadata["expert_return"])
+    # D4RL's reference scores: the expert's return over the dataset's episodes and a random policy's,
+    # measured on the task (InvertedPendulum pays 1 per step, so a random policy earns a few units, not 0)
+    assert meta["ref_max_score"] == pytest.approx(float(np.mean(demos.episode_returns)))
     assert meta["num_episodes_average_score"] == 10 and 0 < meta["ref_min_score"] < 0.05 * meta["ref_max_score"]
     back = import_minari("bmil/test/expert-v0")
     assert back.metadata["task"] == TASK
+    assert back.metadata["expert_return"] == pytest.approx(meta["ref_max_score"])  # kept by the round trip
     np.testing.assert_array_equal(back.observations, demos.observations)
     np.testing.assert_array_equal(back.actions, demos.actions)
     np.testing.assert_array_equal(back.episode_lengths, demos.episode_lengths)

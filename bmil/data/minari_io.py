@@ -32,8 +32,10 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: 
     """Write ``demos`` as the local Minari dataset ``dataset_id`` (default: ``bmil/<Task>/expert-v0``).
     ``author`` and ``author_email`` go into its metadata, as Minari asks of a dataset to be shared.
 
-    The reference scores behind ``minari.get_normalized_score`` are the expert's mean return and,
-    as in D4RL, a uniform-random policy's: unless ``ref_min_score`` is given, Minari measures it
+    The reference scores behind ``minari.get_normalized_score`` are the mean return of the
+    dataset's episodes (what Minari would measure from the expert policy itself, and what
+    ``bmil report`` normalizes by) and, as in D4RL, a uniform-random policy's: unless
+    ``ref_min_score`` is given, Minari measures it
     over ``ref_episodes`` episodes of the recording task (about 100k steps on HalfCheetah). A task
     whose spec Minari cannot store gets no reference scores."""
     check_reference(ref_min_score, ref_episodes)
@@ -51,12 +53,14 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: 
             observations=demos.observations[so:so + T + 1], actions=demos.actions[sa:sa + T],
             rewards=demos.rewards[sa:sa + T].astype(np.float64), terminations=demos.terminations[sa:sa + T],
             truncations=demos.truncations[sa:sa + T], infos={}))
-    ret = demos.metadata.get("expert_return")
+    # the recorded episodes' mean, not the metadata's `expert_return` (the expert's evaluation when
+    # it was trained), so that a round trip through Minari keeps the score runs normalize by
+    ret = float(np.mean(demos.episode_returns)) if demos.num_episodes else None
     ds = minari.create_dataset_from_buffers(
         dataset_id=dataset_id, buffer=buffers, **_minari_env(demos.metadata["env_id"]),
         algorithm_name=demos.metadata.get("expert_algo"),
         author=author, author_email=author_email, code_permalink="bmil",
-        ref_max_score=float(ret) if ret is not None else None, ref_min_score=ref_min_score,
+        ref_max_score=ret, ref_min_score=ref_min_score,
         num_episodes_average_score=ref_episodes,
         description=f"bmil expert demonstrations for {task} (full observation): "
                     + str({k: demos.metadata.get(k) for k in ("seed", "commit", "expert_return")}))
