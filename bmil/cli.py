@@ -166,7 +166,8 @@ def cmd_demos_info(args) -> None:
 
 def cmd_demos_export(args) -> None:
     given = {k: v for k, v in (("author", args.author), ("author_email", args.author_email),
-                               ("ref_min_score", args.ref_min_score), ("ref_episodes", args.ref_episodes))
+                               ("ref_min_score", args.ref_min_score), ("ref_episodes", args.ref_episodes),
+                               ("code_permalink", args.code_permalink))
              if v is not None}  # else the library's defaults
     check_reference(args.ref_min_score, args.ref_episodes)  # before any recording
     demos = load_or_record_demos(args.task, path=args.path, clip_actions=args.clip_actions)
@@ -267,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--author", default=None, help="the dataset's author, kept in its Minari metadata "
                                                   "(default: export_minari's)")
     s.add_argument("--author-email", default=None, help="a contact for the dataset (Minari warns without one)")
+    s.add_argument("--code-permalink", default=None,
+                   help="a link to the code that made the data (default: bmil's version and the recording commit)")
     s.add_argument("--ref-min-score", type=float, default=None,
                    help="the return that minari.get_normalized_score maps to 0 (default: a uniform-random "
                         "policy's mean, which Minari measures on the task)")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import bmil
 from bmil.data.dataset import DatasetError, load_demos, load_file, shipped_path
 
 TASK = "InvertedPendulum"
@@ -52,6 +53,7 @@ def test_minari_roundtrip(demos):
     assert not [w for w in caught if "author_email" in str(w.message) or "eval_env" in str(w.message)]
     meta = minari.load_dataset("bmil/test/expert-v0").storage.metadata
     assert "a@example.org" in meta["author_email"] and "A. Researcher" in meta["author"]
+    assert meta["code_permalink"] == f"bmil {bmil.__version__}, commit {demos.metadata['commit']}"
     assert meta["eval_env_spec"] == meta["env_spec"]
     # D4RL's reference scores: the expert's return over the dataset's episodes and a random policy's,
     # measured on the task (InvertedPendulum pays 1 per step, so a random policy earns a few units, not 0)
@@ -70,12 +72,14 @@ def test_minari_export_cli_keeps_author(capsys):
     from bmil.cli import main
 
     assert main(["demos", "export", TASK, "--dataset-id", "bmil/cli/expert-v0", "--author", "B. Researcher",
-                 "--author-email", "b@example.org", "--ref-min-score", "3.5"]) == 0
+                 "--author-email", "b@example.org", "--ref-min-score", "3.5",
+                 "--code-permalink", "https://example.org/bmil/tree/abc123"]) == 0
     out = capsys.readouterr().out
     assert "bmil/cli/expert-v0 (50 episodes; reference scores: random 3.5, expert" in out
     assert "measures" not in out  # a given score is not measured
     meta = minari.load_dataset("bmil/cli/expert-v0").storage.metadata
     assert "b@example.org" in meta["author_email"] and "B. Researcher" in meta["author"]
+    assert meta["code_permalink"] == "https://example.org/bmil/tree/abc123"
     assert meta["ref_min_score"] == 3.5
 
 

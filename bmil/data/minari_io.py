@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bmil import __version__
 from bmil.data.dataset import FORMAT_VERSION, DatasetError, Demonstrations, check_against_task, task_space, validate
 from bmil.envs import parse_task
 from bmil.utils.io import git_commit
@@ -28,9 +29,12 @@ def check_reference(ref_min_score: float | None = None, ref_episodes: int | None
 
 
 def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: str = "bmil",
-                  author_email: str | None = None, ref_min_score: float | None = None, ref_episodes: int = 100):
+                  author_email: str | None = None, ref_min_score: float | None = None, ref_episodes: int = 100,
+                  code_permalink: str | None = None):
     """Write ``demos`` as the local Minari dataset ``dataset_id`` (default: ``bmil/<Task>/expert-v0``).
-    ``author`` and ``author_email`` go into its metadata, as Minari asks of a dataset to be shared.
+    ``author`` and ``author_email`` go into its metadata, as Minari asks of a dataset to be shared;
+    so does ``code_permalink``, a link to the versioned code that made the data (default: bmil's
+    version and the commit that recorded it, for want of a published address).
 
     The reference scores behind ``minari.get_normalized_score`` are the mean return of the
     dataset's episodes (what Minari would measure from the expert policy itself, and what
@@ -59,7 +63,8 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: 
     ds = minari.create_dataset_from_buffers(
         dataset_id=dataset_id, buffer=buffers, **_minari_env(demos.metadata["env_id"]),
         algorithm_name=demos.metadata.get("expert_algo"),
-        author=author, author_email=author_email, code_permalink="bmil",
+        author=author, author_email=author_email,
+        code_permalink=code_permalink or f"bmil {__version__}, commit {demos.metadata.get('commit') or 'unknown'}",
         ref_max_score=ret, ref_min_score=ref_min_score,
         num_episodes_average_score=ref_episodes,
         description=f"bmil expert demonstrations for {task} (full observation): "
