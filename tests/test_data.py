@@ -68,7 +68,7 @@ def test_minari_roundtrip(demos):
     np.testing.assert_array_equal(back.terminations, demos.terminations)
 
 
-def test_minari_export_cli_keeps_author(capsys):
+def test_minari_export_cli_keeps_author(capsys, tmp_path):
     from bmil.cli import main
 
     assert main(["demos", "export", TASK, "--dataset-id", "bmil/cli/expert-v0", "--author", "B. Researcher",
@@ -81,6 +81,11 @@ def test_minari_export_cli_keeps_author(capsys):
     assert "b@example.org" in meta["author_email"] and "B. Researcher" in meta["author"]
     assert meta["code_permalink"] == "https://example.org/bmil/tree/abc123"
     assert meta["ref_min_score"] == 3.5
+    # a mistyped id is named with the datasets there are, and nothing is written
+    assert main(["demos", "import", "bmil/cli/expert-v1", "--out", str(tmp_path / "d.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "no local Minari dataset 'bmil/cli/expert-v1'" in err and "local datasets: bmil/cli/expert-v0" in err
+    assert not (tmp_path / "d.npz").exists()
 
 
 @pytest.mark.parametrize("flag, value", [("--ref-episodes", "0"), ("--ref-min-score", "nan")])

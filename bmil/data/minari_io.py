@@ -93,7 +93,13 @@ def _minari_env(env_id: str) -> dict:
 def import_minari(dataset_id: str, task: str | None = None, clip_actions: bool = False) -> Demonstrations:
     """Read a local Minari dataset of a v5 task (full observation) into the bmil format, checked against the task."""
     import minari
+    from minari.storage import get_dataset_path
 
+    if not (get_dataset_path(dataset_id) / "data").is_dir():  # Minari's own error speaks of a Python argument
+        local = sorted(minari.list_local_datasets())
+        raise DatasetError(f"no local Minari dataset {dataset_id!r} under {get_dataset_path()} (MINARI_DATASETS_PATH "
+                           f"chooses the folder; `minari download ID` fetches a remote one); local datasets: "
+                           f"{', '.join(local[:20]) + (' ...' if len(local) > 20 else '') if local else 'none'}")
     ds = minari.load_dataset(dataset_id)
     env_id = ds.storage.metadata.get("bmil_task") or (ds.spec.env_spec.id if ds.spec.env_spec is not None else None)
     if task is None:
