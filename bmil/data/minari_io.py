@@ -39,9 +39,9 @@ def export_minari(demos: Demonstrations, dataset_id: str | None = None, author: 
     The reference scores behind ``minari.get_normalized_score`` are the mean return of the
     dataset's episodes (what Minari would measure from the expert policy itself, and what
     ``bmil report`` normalizes by) and, as in D4RL, a uniform-random policy's: unless
-    ``ref_min_score`` is given, Minari measures it
-    over ``ref_episodes`` episodes of the recording task (about 100k steps on HalfCheetah). A task
-    whose spec Minari cannot store gets no reference scores."""
+    ``ref_min_score`` is given, Minari measures it over ``ref_episodes`` episodes of the recording
+    task (about 100k steps on HalfCheetah). A task whose spec Minari cannot store gets no
+    reference scores."""
     check_reference(ref_min_score, ref_episodes)
     import minari
     from minari.data_collector import EpisodeBuffer
