@@ -267,12 +267,28 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     assert diagnostics(["--markdown", f"x={dest.parent}", "--plot", str(png)]) == 0
     table = capsys.readouterr().out
     assert table.count("| x | 0 | 0.00M |") == 1 and png.stat().st_size > 10_000
+    part = tmp_path / "study-part.png"  # a step range: the figure of a stopped run beside the same steps of longer ones
+    assert diagnostics(["--markdown", f"x={dest.parent}", "--plot", str(part), "--from", "100", "--to", "300"]) == 0
+    assert part.stat().st_size > 10_000 and part.read_bytes() != png.read_bytes()
+    with pytest.raises(SystemExit):
+        diagnostics(["--markdown", f"x={dest.parent}", "--plot", str(part), "--from", "300", "--to", "200"])
+    assert "--to must be above --from" in capsys.readouterr().err
     from bmil.experiments.diagnostics import windows
     w = windows(dest, 200)  # 400 steps: two windows, each its own rows' means
     assert [(x["from"], x["to"]) for x in w] == [(0, 200), (200, 400)] and 0 <= w[0]["saturated_share"] <= 1
     assert all(x["grad_norm_model_median"] > 0 and x["grad_norm_disc_median"] > 0 for x in w)
     assert main(["publish", str(tmp_path / "nothing")]) == 2
     assert "only finished runs are published" in capsys.readouterr().err
+
+
+def test_window_series_keeps_the_steps_in_range():
+    from bmil.experiments.plots import window_series
+
+    x, y = np.arange(0, 1000, 100.0), np.arange(10.0)
+    wx, wy = window_series((x, y), 200, 500)
+    assert wx.tolist() == [200, 300, 400, 500] and wy.tolist() == [2, 3, 4, 5]
+    assert window_series((x, y))[0].tolist() == x.tolist()  # no range: the whole series
+    assert window_series((x, y), 850, 950) is None and window_series(None, 0, 10) is None  # under 2 points
 
 
 def test_publish_again_replaces_whole_and_refuses_what_would_lose_a_run(finished_run, copy_run, tmp_path, capsys):

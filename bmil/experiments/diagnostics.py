@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from bmil.algos.config import LossConfig
-from bmil.experiments.plots import _read, band, finite_series, metrics_file
+from bmil.experiments.plots import _read, band, finite_series, metrics_file, window_series
 from bmil.utils.io import read_json
 
 SATURATED = 0.95  # both D accuracies at or above this: D separates agent from expert (nearly) always
@@ -181,9 +181,11 @@ FIGURE_PANELS = (("paper_return", "training return (the paper's metric)"),
                  ("disc_acc_agent", "D accuracy on agent data"), ("disc_acc_expert", "D accuracy on expert data"))
 
 
-def study_figure(groups: list[tuple[str, list[Path]]], path: str | Path) -> Path:
-    """One panel per figure of FIGURE_PANELS against agent steps, one band (seeds' raw curves faint,
-    the mean of the smoothed curves, one std) per label."""
+def study_figure(groups: list[tuple[str, list[Path]]], path: str | Path, start: float = 0,
+                 end: float | None = None) -> Path:
+    """One panel per figure of FIGURE_PANELS against agent steps from ``start`` to ``end``, one band
+    (seeds' raw curves faint, the mean of the smoothed curves, one std) per label. The range is cut
+    before smoothing, so a short run and the same steps of longer ones are smoothed alike."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -193,9 +195,10 @@ def study_figure(groups: list[tuple[str, list[Path]]], path: str | Path) -> Path
     logs = [(label, [_read(metrics_file(r)) for r in runs]) for label, runs in groups]
     for ax, (key, title) in zip(axes, FIGURE_PANELS):
         for i, (label, cs) in enumerate(logs):
-            series = [sr for sr in (finite_series(c, key) for c in cs) if sr is not None]
+            series = [window_series(finite_series(c, key), start, end) for c in cs]
+            series = [sr for sr in series if sr is not None]
             if series:
-                band(ax, series, label, color=f"C{i}")
+                band(ax, series, label, color=f"C{i}", start=start)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("agent steps")
         ax.grid(alpha=0.3)
@@ -214,11 +217,14 @@ def main(argv=None) -> int:
     p.add_argument("--markdown", action="store_true", help="a study table: one row per run, then each label's means")
     p.add_argument("--windows", type=float, default=None, metavar="STEPS",
                    help="per window of this many agent steps: training return, D, reward, policy std, lr")
-    p.add_argument("--from", dest="start", type=float, default=0, help="with --windows: the first step")
-    p.add_argument("--to", dest="end", type=float, default=None, help="with --windows: the last step")
+    p.add_argument("--from", dest="start", type=float, default=0, help="with --windows or --plot: the first step")
+    p.add_argument("--to", dest="end", type=float, default=None, help="with --windows or --plot: the last step")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="with --markdown: also a figure of the labels' curves (mean and std over seeds)")
     a = p.parse_args(argv)
+    if a.start < 0 or (a.end is not None and a.end <= a.start):
+        given = f"--from {a.start:g}" + ("" if a.end is None else f" --to {a.end:g}")
+        p.error(f"{given}: the range of agent steps must start at 0 or later, and --to must be above --from")
     groups = []
     if a.markdown:
         for item in a.runs:
@@ -235,7 +241,7 @@ def main(argv=None) -> int:
     if a.markdown:
         print(markdown(groups), end="")
         if a.plot:
-            study_figure(groups, a.plot)
+            study_figure(groups, a.plot, a.start, a.end)
         return 0
     if a.windows:
         for r in a.runs:

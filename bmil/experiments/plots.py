@@ -55,13 +55,22 @@ def finite_series(c: dict, key: str):
     return (x[m], y[m]) if m.sum() >= 2 else None
 
 
-def band(ax, series: list, label: str, color=None, points: int = 200) -> None:
+def window_series(sr, start: float = 0, end: float | None = None):
+    """The part of a (agent steps, values) series with start <= steps <= end, or None if < 2 points."""
+    if sr is None:
+        return None
+    x, y = sr
+    m = (x >= start) & (x <= (np.inf if end is None else end))
+    return (x[m], y[m]) if m.sum() >= 2 else None
+
+
+def band(ax, series: list, label: str, color=None, points: int = 200, start: float = 0) -> None:
     """Several seeds' curves on one axis: each raw curve faint, the mean over seeds of the smoothed
-    curves as a line and one std as a band (over the steps all of them reached)."""
+    curves as a line and one std as a band (from ``start`` over the steps all of them reached)."""
     for x, y in series:
         line, = ax.plot(x, y, color=color, alpha=0.12, lw=0.5)
         color = line.get_color()
-    grid = np.linspace(0, min(x[-1] for x, _ in series), points)
+    grid = np.linspace(start, min(x[-1] for x, _ in series), points)
     ys = np.stack([np.interp(grid, x, smooth(y)) for x, y in series])
     mu, sd = ys.mean(0), ys.std(0)
     ax.plot(grid, mu, color=color, label=f"{label} ({len(series)} seed{'s' if len(series) > 1 else ''})")
