@@ -163,3 +163,26 @@ def test_summary_holds_the_paper_metric_and_the_final_evaluation(finished_run):
         res = run_episodes(policy, "InvertedPendulum-P", 3, det, 123)
         np.testing.assert_allclose(res["returns"], s["final_eval"]["deterministic" if det else "stochastic"]["returns"],
                                    rtol=1e-6)
+
+
+def test_a_run_records_each_machine_it_trained_on(tmp_path, capsys, monkeypatch):
+    """config.json and summary.json list the machines a run trained on, in order: a resume on the same
+    machine adds nothing, one elsewhere adds that machine (floats differ across CPUs)."""
+    from bmil.algos import trainer
+    from bmil.utils.io import system_info
+
+    here = system_info()
+    assert here["numpy"] == np.__version__ and here["cpu"] and here["cpu_count"] >= 1
+    elsewhere = {**here, "cpu": "another CPU"}
+    run = tmp_path / "run"
+    argv = ["train", *TINY_ARGS, "--timesteps", str(TINY_STEPS), "--out", str(run), "--resume"]
+    systems = lambda name: json.loads((run / name).read_text())["systems"]  # noqa: E731
+    for stop, machine in ((3, here), (6, here), (9, elsewhere)):
+        with monkeypatch.context() as m:
+            _stop_after(m, stop)
+            m.setattr(trainer, "system_info", lambda machine=machine: machine)
+            assert main(argv) == 0
+        assert f"stopped at agent step {stop * 20}" in capsys.readouterr().out
+    assert systems("config.json") == [here, elsewhere]
+    assert main(argv) == 0
+    assert systems("summary.json") == systems("config.json") == [here, elsewhere, here]

@@ -41,7 +41,7 @@ from bmil.envs import parse_task
 from bmil.experts.demos import load_or_record_demos
 from bmil.envs.vector import make_vector_env
 from bmil.nets.model import BMILModel
-from bmil.utils.io import git_commit, remove_stale_tmp, write_json
+from bmil.utils.io import git_commit, remove_stale_tmp, system_info, write_json
 from bmil.utils.lock import FolderLock
 
 CKPT = checkpoint.CKPT
@@ -54,6 +54,7 @@ class Trainer:
         self.cfg = validate(cfg)
         self.out = Path(out)
         self.commit = git_commit()  # the code that runs: taken now, not when the run ends
+        self.systems = [system_info()]  # each machine the run trained on, in order (resumes may move it)
         r, m = cfg.rollout, cfg.model
         if cfg.run.threads:
             torch.set_num_threads(cfg.run.threads)
@@ -207,7 +208,7 @@ class Trainer:
             "rng": {"numpy": self.rng.bit_generator.state, "torch_gen": self.gen.get_state(),
                     "torch": torch.get_rng_state(), "python": random.getstate(), "np_global": np.random.get_state()},
             "counters": {"update": self.updates, "elapsed": self.elapsed, "bc_samples": self.bc_samples},
-            "evals": self.evals,
+            "evals": self.evals, "systems": self.systems,
         }
 
     def save_checkpoint(self) -> None:
@@ -233,6 +234,8 @@ class Trainer:
         cnt = s["counters"]
         self.updates, self.elapsed, self.bc_samples = cnt["update"], cnt["elapsed"], cnt.get("bc_samples", 0)
         self.evals = s["evals"]
+        here, before = self.systems[-1], s.get("systems") or []  # checkpoints before 2026-12-24 have none
+        self.systems = before + [here] if before[-1:] != [here] else before
         # Environments cannot be checkpointed mid-episode: they restart, seeded from the update count.
         self.collector.reset(seed=self.cfg.seed * 1000 + 7919 * self.updates, update_stats=False)
 
@@ -312,7 +315,7 @@ class Trainer:
             self.load_checkpoint(ck)
             print(f"resumed from {ck} at agent step {self.agent_steps} (update {self.updates})")
         write_json(self.out / "config.json", {"config": self.cfg.to_dict(), "commit": self.commit,
-                                              "demos_sha256": self.demos_sha256})
+                                              "demos_sha256": self.demos_sha256, "systems": self.systems})
         return resumed
 
     def _log(self, log: RunLogger, stats: dict, sps: float) -> None:
@@ -355,7 +358,7 @@ class Trainer:
             "expert_return": self.expert_return, "train_seconds": self.elapsed,
             "agent_steps_per_s": self.agent_steps / max(self.elapsed, 1e-9) if not self.bc else None,
             "commit": self.commit, "demos_sha256": self.demos_sha256, "config": self.cfg.to_dict(),
-            "final_eval": final, "evals": self.evals,
+            "systems": self.systems, "final_eval": final, "evals": self.evals,
         }
         write_json(self.out / "summary.json", summary)
         print(f"final return ({run.final_eval_episodes} episodes, seeds from {run.final_eval_seed}): stochastic "
