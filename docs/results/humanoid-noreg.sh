@@ -2,21 +2,32 @@
 # Why GAIL-RF climbs faster than BMIL on Humanoid-P (docs/results/gaps.md, Humanoid-P). BMIL differs from
 # GAIL-RF in two parts: its D reads the belief (and trains it), and its belief carries the forward, inverse
 # and action regularizers with their replay. The bmil-noreg preset keeps the first and drops the second
-# (bmil/algos/presets.py), so it tells the two apart. Seeds 0 and 1 as one population, on the grid's
-# schedule (7.5M agent steps, so the learning rate decays as in the grid's runs), stopped at 2.5M agent
-# steps, where the grid's BMIL and GAIL-RF runs are already apart (1.5-2.5M). About 1 hour on one core
-# (700 agent steps/s per seed). Resumable: run it again and it goes on from its checkpoints.
+# (bmil/algos/presets.py), so it tells the two apart: it differs from GAIL-RF in model.disc_reads_belief
+# alone. D reading the belief is itself two parts: D's input, and L^IM (D's loss through the frozen D,
+# loss.imitation_coef) training the belief; ROW=no-lim sets loss.imitation_coef=0 to tell those apart.
+# Seeds 0 and 1 as one population, on the grid's schedule (7.5M agent steps, so the learning rate decays
+# as in the grid's runs), stopped at 2.5M agent steps, where the grid's BMIL and GAIL-RF runs are already
+# apart (1.5-2.5M). About 1 hour per row on one core (about 680 agent steps/s per seed). Resumable: run it
+# again and it goes on from its checkpoints.
 #
-#   OUT=~/bmil-runs/diag/bmil-noreg-hum bash docs/results/humanoid-noreg.sh            # train, stop at 2.5M
-#   OUT=~/bmil-runs/diag/bmil-noreg-hum STAGE=publish bash docs/results/humanoid-noreg.sh  # config, metrics, plot
-#   python -m bmil.experiments.diagnostics results/diagnostics/humanoid-p-noreg/seed0 --windows 500000
+#   bash docs/results/humanoid-noreg.sh                      # ROW=noreg: train, stop at 2.5M
+#   ROW=no-lim bash docs/results/humanoid-noreg.sh           # the same with loss.imitation_coef=0
+#   STAGE=publish bash docs/results/humanoid-noreg.sh        # (with ROW=...) config, metrics, plot
+#   python -m bmil.experiments.diagnostics results/diagnostics/humanoid-p-noreg/seed0 --windows 500000 --to 2500000
 #   python -m bmil.experiments.diagnostics --markdown bmil-noreg=results/diagnostics/humanoid-p-noreg \
+#     bmil-noreg-no-lim=results/diagnostics/humanoid-p-noreg-no-lim \
 #     bmil=results/paper-grid/bmil/Humanoid-P gail-rf=results/paper-grid/gail-rf/Humanoid-P \
 #     --to 2500000 --plot docs/results/humanoid-noreg.png
 set -euo pipefail
-OUT=${OUT:-$HOME/bmil-runs/diag/bmil-noreg-hum}
+ROW=${ROW:-noreg}
+case "$ROW" in
+  noreg) EXTRA=(); SUFFIX= ;;
+  no-lim) EXTRA=(--set loss.imitation_coef=0); SUFFIX=-no-lim ;;
+  *) echo "ROW=$ROW: expected noreg or no-lim" >&2; exit 2 ;;
+esac
+OUT=${OUT:-$HOME/bmil-runs/diag/bmil-noreg-hum$SUFFIX}
 STOP=${STOP:-2500000}
-DEST=${DEST:-results/diagnostics/humanoid-p-noreg}
+DEST=${DEST:-results/diagnostics/humanoid-p-noreg$SUFFIX}
 SEEDS=(0 1)
 
 if [ "${STAGE:-train}" = publish ]; then
@@ -41,7 +52,7 @@ past_stop() {
 
 if past_stop; then echo "both seeds are past $STOP agent steps in $OUT"; exit 0; fi
 bmil train --algo bmil-noreg --task Humanoid-P --seeds 0-1 --timesteps 7500000 --set rollout.env_backend=auto \
-  --threads 1 --no-progress --out "$OUT" --resume &
+  --threads 1 --no-progress --out "$OUT" --resume ${EXTRA[@]+"${EXTRA[@]}"} &
 pid=$!
 while kill -0 "$pid" 2>/dev/null; do
   # SIGTERM: the trainer writes a checkpoint and exits
