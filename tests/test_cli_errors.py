@@ -186,3 +186,19 @@ def test_a_run_records_each_machine_it_trained_on(tmp_path, capsys, monkeypatch)
     assert systems("config.json") == [here, elsewhere]
     assert main(argv) == 0
     assert systems("summary.json") == systems("config.json") == [here, elsewhere, here]
+
+
+def test_a_resumed_checkpoint_of_older_code_marks_its_machine_unknown(tmp_path, capsys, monkeypatch):
+    """A checkpoint written before runs recorded their machines resumes with that machine as null."""
+    run = tmp_path / "run"
+    argv = ["train", *TINY_ARGS, "--timesteps", str(TINY_STEPS), "--out", str(run), "--resume"]
+    with monkeypatch.context() as m:
+        _stop_after(m, 3)
+        assert main(argv) == 0
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    del ck["systems"]
+    torch.save(ck, run / "checkpoint.pt")
+    assert main(argv) == 0
+    assert "resumed from" in capsys.readouterr().out
+    here = json.loads((run / "summary.json").read_text())["systems"]
+    assert len(here) == 2 and here[0] is None and here[1]["cpu"]

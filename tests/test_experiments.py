@@ -273,6 +273,9 @@ def test_publish_is_compact_and_acts_as_the_run(finished_run, tmp_path, capsys):
     with pytest.raises(SystemExit):
         diagnostics(["--markdown", f"x={dest.parent}", "--plot", str(part), "--from", "300", "--to", "200"])
     assert "--to must be above --from" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a range with nothing to bound
+        diagnostics(["--markdown", f"x={dest.parent}", "--to", "200"])
+    assert "--from and --to bound --windows or the --plot figure" in capsys.readouterr().err
     from bmil.experiments.diagnostics import windows
     w = windows(dest, 200)  # 400 steps: two windows, each its own rows' means
     assert [(x["from"], x["to"]) for x in w] == [(0, 200), (200, 400)] and 0 <= w[0]["saturated_share"] <= 1

@@ -234,7 +234,8 @@ class Trainer:
         cnt = s["counters"]
         self.updates, self.elapsed, self.bc_samples = cnt["update"], cnt["elapsed"], cnt.get("bc_samples", 0)
         self.evals = s["evals"]
-        here, before = self.systems[-1], s.get("systems") or []  # checkpoints before 2026-12-24 have none
+        # checkpoints of code before 3b1c3c6 hold no "systems": their machine is not known (None)
+        here, before = self.systems[-1], s.get("systems", [None])
         self.systems = before + [here] if before[-1:] != [here] else before
         # Environments cannot be checkpointed mid-episode: they restart, seeded from the update count.
         self.collector.reset(seed=self.cfg.seed * 1000 + 7919 * self.updates, update_stats=False)

@@ -222,6 +222,8 @@ def main(argv=None) -> int:
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="with --markdown: also a figure of the labels' curves (mean and std over seeds)")
     a = p.parse_args(argv)
+    if (a.start or a.end is not None) and not (a.windows or a.plot):
+        p.error("--from and --to bound --windows or the --plot figure; give one of those with them")
     if a.start < 0 or (a.end is not None and a.end <= a.start):
         given = f"--from {a.start:g}" + ("" if a.end is None else f" --to {a.end:g}")
         p.error(f"{given}: the range of agent steps must start at 0 or later, and --to must be above --from")

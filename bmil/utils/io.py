@@ -102,8 +102,8 @@ def system_info() -> dict:
             versions[package] = importlib.metadata.version(package)
         except importlib.metadata.PackageNotFoundError:
             versions[package] = None
-    return {"cpu": cpu, "cpu_count": os.cpu_count(), "os": platform.platform(), "python": platform.python_version(),
-            **versions}
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()  # usable here
+    return {"cpu": cpu, "cpu_count": cpus, "os": platform.platform(), "python": platform.python_version(), **versions}
 
 
 def git_commit() -> str:

@@ -54,9 +54,10 @@ if past_stop; then echo "both seeds are past $STOP agent steps in $OUT"; exit 0;
 bmil train --algo bmil-noreg --task Humanoid-P --seeds 0-1 --timesteps 7500000 --set rollout.env_backend=auto \
   --threads 1 --no-progress --out "$OUT" --resume ${EXTRA[@]+"${EXTRA[@]}"} &
 pid=$!
+trap 'kill -TERM "$pid" 2>/dev/null' TERM INT  # stopping the script stops the training, with a checkpoint
 while kill -0 "$pid" 2>/dev/null; do
   # SIGTERM: the trainer writes a checkpoint and exits
   if past_stop; then kill -TERM "$pid"; break; fi
   sleep 60
 done
-wait "$pid" || true
+wait "$pid"  # the trainer's own exit status: 0 when stopped by SIGTERM, 2 with its error otherwise
