@@ -7,7 +7,7 @@
 # loss.imitation_coef) training the belief; ROW=no-lim sets loss.imitation_coef=0 to tell those apart.
 # Seeds 0 and 1 as one population, on the grid's schedule (7.5M agent steps, so the learning rate decays
 # as in the grid's runs), stopped at 2.5M agent steps, where the grid's BMIL and GAIL-RF runs are already
-# apart (1.5-2.5M). About 1 hour per row on one core (about 680 agent steps/s per seed). Resumable: run it
+# apart (1.5-2.5M). About 1 hour per row on one core beside another run. Resumable: run it
 # again and it goes on from its checkpoints.
 #
 #   bash docs/results/humanoid-noreg.sh                      # ROW=noreg: train, stop at 2.5M
