@@ -183,6 +183,24 @@ def test_belief_resets_at_episode_start(kind):
     assert all(x.grad is None or x.grad.abs().sum() == 0 for x in leaves)
 
 
+@pytest.mark.parametrize("kind", list(BELIEFS))
+def test_belief_without_actions_reads_observations_only(kind):
+    """model.belief_reads_actions=false: the same observations with other previous actions give
+    the same beliefs; with the default they do not. D's own belief (GAIL-RR) follows the option."""
+    T, B = 6, 3
+    obs, acts = torch.randn(T, B, OBS), [torch.randn(T, B, ACT) for _ in range(2)]
+    first = torch.zeros(T, B)
+    first[0] = 1
+    for reads in (True, False):
+        m = make_model(belief=kind, belief_reads_actions=reads, disc_recurrent=True)
+        for bel in (m.belief, m.disc_belief):
+            b = [bel.unroll(obs, a, bel.initial_state(B), first)[0] for a in acts]
+            assert torch.equal(b[0], b[1]) is not reads
+    # the regularizers' n = 1 action code still encodes the actions
+    enc = make_model(belief_reads_actions=False).encoder
+    assert not torch.allclose(enc.act(acts[0]), enc.act(acts[1]))
+
+
 def test_streams_flag_episode_starts():
     from bmil.algos.streams import EpisodeStreams
 

@@ -51,6 +51,9 @@ class ModelConfig:
     disc_reads_belief: bool = True
     disc_reads_obs: bool = True
     disc_recurrent: bool = False  # D has its own belief module of the same kind (GAIL-RR)
+    # Belief modules read (o_t, a_{t-1}), as the paper's; False: the observations only (a
+    # diagnostic: does D tell agent from expert by the belief's record of the agent's actions?)
+    belief_reads_actions: bool = True
     obs_stack: int = F(1, ge=1)  # feed-forward input of o_t and the (obs_stack - 1) previous observations
     attention_window: int = F(16, ge=1)  # a "transformer" belief attends to the last this many steps
     log_std_init: float = 0.0  # the original used -1 for Ant (the task spec's agent defaults set it)

@@ -87,15 +87,21 @@ def state_to(state, device):
 # ---------------------------------------------------------------- input encoders
 class InputEncoder(nn.Module):
     """[enc(o_t), enc(a_{t-1})]: obs Linear-64-tanh-64-tanh, action Linear-64-tanh; a_{t-1} is
-    detached and zeroed at episode starts."""
+    detached and zeroed at episode starts. With ``reads_actions`` False a_{t-1} is zeroed at every
+    step, so the belief is a function of the observations alone (``act`` still encodes actions
+    for the regularizers)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, obs_hidden=(64, 64), act_hidden: int = 64):
+    def __init__(self, obs_dim: int, act_dim: int, obs_hidden=(64, 64), act_hidden: int = 64,
+                 reads_actions: bool = True):
         super().__init__()
         self.obs = mlp(obs_dim, tuple(obs_hidden))
         self.act = mlp(act_dim, (act_hidden,))
         self.out_dim = obs_hidden[-1] + act_hidden
+        self.reads_actions = reads_actions
 
     def forward(self, obs, prev_act, keep):
+        if not self.reads_actions:
+            keep = torch.zeros_like(keep)
         return torch.cat([self.obs(obs), self.act(prev_act.detach() * keep)], -1)
 
 

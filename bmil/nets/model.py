@@ -139,7 +139,7 @@ class BMILModel(nn.Module):
     def _make_belief(cfg, obs_dim: int, act_dim: int) -> nn.Module:
         if cfg.belief not in BELIEFS:
             raise ValueError(f"unknown belief module {cfg.belief!r}; known: none, {', '.join(BELIEFS)}")
-        enc = InputEncoder(obs_dim, act_dim, tuple(cfg.obs_encoder), cfg.act_encoder)
+        enc = InputEncoder(obs_dim, act_dim, tuple(cfg.obs_encoder), cfg.act_encoder, cfg.belief_reads_actions)
         return BELIEFS[cfg.belief](enc, hidden=cfg.belief_dim, window=cfg.attention_window)
 
     @property

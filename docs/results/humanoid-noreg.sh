@@ -5,6 +5,8 @@
 # (bmil/algos/presets.py), so it tells the two apart: it differs from GAIL-RF in model.disc_reads_belief
 # alone. D reading the belief is itself two parts: D's input, and L^IM (D's loss through the frozen D,
 # loss.imitation_coef) training the belief; ROW=no-lim sets loss.imitation_coef=0 to tell those apart.
+# ROW=no-act keeps both and takes the previous actions out of the belief's input
+# (model.belief_reads_actions=false): does D tell agent from expert by the belief's record of the actions?
 # Seeds 0 and 1 as one population, on the grid's schedule (7.5M agent steps, so the learning rate decays
 # as in the grid's runs), stopped at 2.5M agent steps, where the grid's BMIL and GAIL-RF runs are already
 # apart (1.5-2.5M). About 1 hour per row on one core beside another run. Resumable: run it
@@ -12,10 +14,12 @@
 #
 #   bash docs/results/humanoid-noreg.sh                      # ROW=noreg: train, stop at 2.5M
 #   ROW=no-lim bash docs/results/humanoid-noreg.sh           # the same with loss.imitation_coef=0
+#   ROW=no-act bash docs/results/humanoid-noreg.sh           # the same with model.belief_reads_actions=false
 #   STAGE=publish bash docs/results/humanoid-noreg.sh        # (with ROW=...) config, metrics, plot
 #   python -m bmil.experiments.diagnostics results/diagnostics/humanoid-p-noreg/seed0 --windows 500000 --to 2500000
 #   python -m bmil.experiments.diagnostics --markdown bmil-noreg=results/diagnostics/humanoid-p-noreg \
 #     bmil-noreg-no-lim=results/diagnostics/humanoid-p-noreg-no-lim \
+#     bmil-noreg-no-act=results/diagnostics/humanoid-p-noreg-no-act \
 #     bmil=results/paper-grid/bmil/Humanoid-P gail-rf=results/paper-grid/gail-rf/Humanoid-P \
 #     --to 2500000 --plot docs/results/humanoid-noreg.png
 set -euo pipefail
@@ -23,7 +27,8 @@ ROW=${ROW:-noreg}
 case "$ROW" in
   noreg) EXTRA=(); SUFFIX= ;;
   no-lim) EXTRA=(--set loss.imitation_coef=0); SUFFIX=-no-lim ;;
-  *) echo "ROW=$ROW: expected noreg or no-lim" >&2; exit 2 ;;
+  no-act) EXTRA=(--set model.belief_reads_actions=false); SUFFIX=-no-act ;;
+  *) echo "ROW=$ROW: expected noreg, no-lim or no-act" >&2; exit 2 ;;
 esac
 OUT=${OUT:-$HOME/bmil-runs/diag/bmil-noreg-hum$SUFFIX}
 STOP=${STOP:-2500000}
