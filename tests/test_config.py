@@ -3,6 +3,7 @@ before any environment starts; old saved configs read with the behaviour they tr
 
 import pytest
 
+from bmil.algos.checkpoint import config_diff
 from bmil.algos.config import LEGACY, ConfigError, TrainConfig, parse_text, set_field, validate
 from bmil.algos.presets import make_config
 from bmil.cli import main
@@ -162,6 +163,34 @@ def test_saved_config_round_trips():
     cfg = make_config("gail-rr", TASK, 3)
     back = TrainConfig.from_dict(cfg.to_dict())
     assert back == cfg and back.loss.agent_label == (0.0, 0.2)
+
+
+# The sections' fields at commit 08bf42d, which trained most of the published grid
+FIELDS_AT_08BF42D = {
+    "model": {"act_encoder", "attention_window", "belief", "belief_dim", "clip_actions", "conv_filters", "conv_kernel",
+              "disc_reads_belief", "disc_reads_obs", "disc_recurrent", "hidden", "ks", "log_std_init",
+              "mean_init_gain", "obs_encoder", "obs_stack", "policy_reads_belief", "policy_reads_obs", "reg_hidden",
+              "reg_space", "reg_terms", "window"},
+    "loss": {"agent_label", "belief_training", "bootstrap_truncation", "disc_coef", "entropy_coef", "expert_label",
+             "gae_lambda", "gamma", "grad_clip", "imitation_coef", "imitation_disc", "inverse_first", "max_grad_norm",
+             "objective", "onpolicy_reg", "onpolicy_reg_mean", "reg_coef", "reg_mask_mean", "reward_eps", "value_coef"},
+    "optim": {"alpha", "disc_lr", "eps", "linear_decay", "lr"},
+    "rollout": {"env_backend", "expert_partition", "num_demos", "num_envs", "num_expert_streams", "obs_clip",
+                "offpolicy_updates", "replay_episodes", "replay_streams", "rollout_len", "tbptt", "tbptt_graph",
+                "tbptt_updates"},
+}
+
+
+@pytest.mark.parametrize("algo", ["bmil", "gail-rr"])
+def test_a_checkpoint_of_08bf42d_resumes_with_todays_fields(algo):
+    """A field added since then needs its LEGACY value (how runs trained before it), or every
+    checkpoint of the grid would be refused on resume."""
+    now = make_config(algo, TASK, 1).to_dict()
+    old = {k: (dict(v) if isinstance(v, dict) else v) for k, v in now.items()}
+    for sec, names in FIELDS_AT_08BF42D.items():
+        for name in set(old[sec]) - names:
+            del old[sec][name]
+    assert config_diff(old, now) == []
 
 
 def test_old_config_gets_the_legacy_behaviour():

@@ -446,6 +446,7 @@ LEGACY = {
     ("rollout", "tbptt_updates"): 1,
     ("rollout", "expert_partition"): False,
     ("rollout", "tbptt_graph"): "rerun",
+    ("model", "belief_reads_actions"): True,
 }
 
 
