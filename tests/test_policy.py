@@ -17,11 +17,11 @@ from bmil.nets.model import BMILModel
 TASK = "InvertedPendulum-P"
 
 
-def make_policy(algo="bmil", **sets) -> BMILPolicy:
+def make_policy(algo="bmil", task=TASK, **sets) -> BMILPolicy:
     """An untrained policy whose actions are O(1) and depend on its belief (no trainer, no vector env)."""
-    cfg = make_config(algo, TASK)
+    cfg = make_config(algo, task)
     override(cfg, [f"{k}={v}" for k, v in sets.items()])
-    env = make_env(TASK)
+    env = make_env(task)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(0)
     model = BMILModel(cfg.model, obs_dim, act_dim)
@@ -78,6 +78,16 @@ def test_evaluate_policy_gives_bmil_evals_returns(finished_run):
     assert sorted(per_env) == list(range(n)) and sorted(rewards) == sorted(per_env.values())
     np.testing.assert_allclose([per_env[i] for i in range(n)], ours["returns"], rtol=1e-6)
     assert np.mean(lengths) == ours["length_mean"]
+
+
+def test_reward_terms_add_up_to_the_return():
+    """Each episode's reward_* terms of the environment's info, averaged over episodes, sum to the
+    mean return (Hopper: survive + forward - control)."""
+    res = run_episodes(make_policy(task="Hopper-P"), "Hopper-P", 3, False, seed=5, max_steps=300)
+    terms = res["reward_terms"]
+    assert {"reward_forward", "reward_ctrl", "reward_survive"} <= set(terms) and terms["reward_ctrl"] < 0
+    assert 0 < terms["reward_survive"] <= res["length_mean"]  # 1 per healthy step (a falling one pays 0)
+    assert sum(terms.values()) == pytest.approx(res["return_mean"], rel=1e-6, abs=1e-6)
 
 
 def test_predict_shapes_bounds_and_errors():

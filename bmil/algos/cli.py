@@ -74,6 +74,9 @@ def cmd_eval(args) -> None:
     else:
         print(f"{cfg.algo} on {cfg.task}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} "
               f"episodes; {100 * res['actions_at_bound']:.1f}% of action components at the action space's bound")
+        if res["reward_terms"]:
+            print("reward terms, mean per episode: "
+                  + ", ".join(f"{k.removeprefix('reward_')} {v:.1f}" for k, v in res["reward_terms"].items()))
 
 
 def cmd_algos(args) -> None:

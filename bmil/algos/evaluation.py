@@ -14,7 +14,10 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
     action noise seeded with ``seed``; ``record(i, features, info, env)`` sees every step
     (``features``: what the policy read, b_t or the feed-forward input). ``actions_at_bound``: the
     share of action components at the action space's bound, where clipping put them; an expert
-    whose actions never sit there lets a discriminator tell the two apart by it."""
+    whose actions never sit there lets a discriminator tell the two apart by it. ``reward_terms``:
+    the mean over episodes of each episode's sum of every ``reward_*`` entry of the environment's
+    info (Gymnasium's MuJoCo tasks: ``reward_forward``, ``reward_ctrl``, ``reward_survive``, ...),
+    so a return can be read as what it paid for."""
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     envs = [make_env(task, **(make_kwargs or {})) for _ in range(episodes)]
@@ -29,6 +32,7 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
     rets, lens = np.zeros(episodes), np.zeros(episodes, np.int64)
     space = envs[0].action_space
     at_bound = 0  # action components the policy sent exactly to a bound (its noise clipped there)
+    terms: dict[str, np.ndarray] = {}
     active = np.ones(episodes, bool)
     while active.any():
         acts, state, feats = policy.step(obs, state, start, deterministic)
@@ -38,6 +42,9 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
                 record(i, feats[i], infos[i], envs[i])
             at_bound += int(np.count_nonzero((acts[i] <= space.low) | (acts[i] >= space.high)))
             o, r, term, trunc, infos[i] = envs[i].step(acts[i])
+            for k, v in infos[i].items():
+                if k.startswith("reward_") and np.ndim(v) == 0:
+                    terms.setdefault(k, np.zeros(episodes))[i] += float(v)
             obs[i] = o
             rets[i] += r
             lens[i] += 1
@@ -47,5 +54,5 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
         e.close()
     return {"return_mean": float(rets.mean()), "return_std": float(rets.std()), "episodes": episodes,
             "length_mean": float(lens.mean()), "returns": rets.tolist(), "seed": seed,
-            "deterministic": deterministic,
+            "deterministic": deterministic, "reward_terms": {k: float(v.mean()) for k, v in terms.items()},
             "actions_at_bound": at_bound / max(1, int(lens.sum()) * int(np.prod(space.shape)))}
