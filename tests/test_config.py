@@ -40,6 +40,7 @@ def refused(capsys, tmp_path, *args) -> str:
     ("model.ks=1,x", "model.ks: ['1', 'x'] is not allowed; it must be a list of values, each an integer >= 1"),
     ("model.window=diagonal", "model.window: 'diagonal' is not allowed; it must be one of 'original', 'paper'"),
     ("model.belief=rnn", "model.belief: 'rnn' is not allowed; it must be one of 'none', 'gru', 'lstm', 'transformer'"),
+    ("loss.reward_form=airl", "loss.reward_form: 'airl' is not allowed; it must be one of 'gail', 'log_d', 'logit'"),
     ("model.clip_actions=yes", "model.clip_actions: 'yes' is not allowed; it must be true or false"),
     ("loss.agent_label=0.3", "loss.agent_label: 0.3 is not allowed; it must be a list of 2 values, each a number >= 0"),
     ("run.eval_every=-5", "run.eval_every: -5 is not allowed; it must be an integer >= 0"),

@@ -119,6 +119,23 @@ def test_gail_reward_and_disc_loss():
     assert L.belief_imitation_loss(la, le, torch.zeros(2), torch.ones(2)) == -good
 
 
+def test_reward_forms_have_their_signs():
+    logits = torch.tensor([-20.0, -1.0, 0.0, 1.0, 20.0])
+    d = torch.sigmoid(logits)
+    gail, log_d, logit = (L.gail_reward(logits, 1e-3, f) for f in ("gail", "log_d", "logit"))
+    torch.testing.assert_close(log_d, torch.log(d + 1e-3))
+    assert torch.equal(logit, logits)
+    dd = torch.sigmoid(logits.double())  # the identity in float64, where D is not 1.0 at a logit of 20
+    torch.testing.assert_close(logits.double(), torch.log(dd) - torch.log(1 - dd))
+    eps_bound = float(np.log(1 + 1e-3)) + 1e-6
+    assert (gail >= -eps_bound).all() and (log_d <= eps_bound).all() and (log_d[:4] < 0).all()
+    assert (logit[:2] < 0).all() and (logit[3:] > 0).all()
+    for r in (gail, log_d, logit):  # each rises with D
+        assert (r.diff() > 0).all()
+    with pytest.raises(ValueError, match="gail, log_d or logit"):
+        L.gail_reward(logits, 1e-3, "airl")
+
+
 def _imitation_grad(detach_belief: bool):
     m = make_model()
     T, B = 4, 3

@@ -43,6 +43,17 @@ def test_same_seed_same_first_updates(tmp_path):
     assert any(not torch.equal(pa, pc) for pa, pc in zip(a.model.parameters(), c.model.parameters()))
 
 
+def test_the_reward_form_reaches_the_policy(tmp_path):
+    # the first rollout and D are the same for all three (same seed): only the reward differs
+    trainers = {f: Trainer(small_config(**{"loss.reward_form": f}), tmp_path / f) for f in ("gail", "log_d", "logit")}
+    stats = {f: tr.update() for f, tr in trainers.items()}
+    assert stats["gail"]["gail_reward"] > 0 > stats["log_d"]["gail_reward"]
+    assert stats["log_d"]["gail_reward"] < stats["logit"]["gail_reward"] < stats["gail"]["gail_reward"]
+    actors = {f: list(tr.model.actor.parameters()) for f, tr in trainers.items()}
+    for f in ("log_d", "logit"):
+        assert any(not torch.equal(a, b) for a, b in zip(actors["gail"], actors[f]))
+
+
 def test_task_aware_imitation_and_a2c_reach_the_belief(tmp_path):
     # no regularizers: only A2C and L^IM can move the belief
     tr = Trainer(small_config(**{"loss.reg_coef": 0.0, "loss.onpolicy_reg": "false"}), tmp_path)

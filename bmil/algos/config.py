@@ -86,7 +86,11 @@ class LossConfig:
     value_coef: float = F(0.5, ge=0)
     entropy_coef: float = F(0.0, ge=0)
     max_grad_norm: float = F(0.5, gt=0)
-    reward_eps: float = F(1e-3, gt=0)  # r = -log(1 - D + eps)
+    reward_eps: float = F(1e-3, gt=0)  # r = -log(1 - D + eps) (reward_form "gail"; "log_d": log(D + eps))
+    # The reward's form (losses.gail_reward): "gail", -log(1 - D + eps) >= -log(1 + eps), about 0, the
+    # paper's, which pays for every step survived; "log_d", log(D + eps) <= log(1 + eps); "logit",
+    # log D - log(1 - D), of either sign
+    reward_form: Literal["gail", "log_d", "logit"] = "gail"
     disc_coef: float = F(0.2, ge=0)
     agent_label: tuple[float, float] = F((0.0, 0.2), ge=0, le=1)  # soft labels, redrawn every iteration
     expert_label: tuple[float, float] = F((0.8, 1.0), ge=0, le=1)
@@ -447,6 +451,7 @@ LEGACY = {
     ("rollout", "expert_partition"): False,
     ("rollout", "tbptt_graph"): "rerun",
     ("model", "belief_reads_actions"): True,
+    ("loss", "reward_form"): "gail",
 }
 
 

@@ -36,9 +36,20 @@ def a2c_loss(log_prob, values, advantages, returns, value_coef: float, entropy=N
 
 
 # ------------------------------------------------------------------ GAIL
-def gail_reward(logits, eps: float = 1e-3):
-    """r = -log(1 - D(b, a) + eps) with D = sigmoid(logits) = P(expert) (Algorithm 1, line 6)."""
-    return -torch.log(1.0 - torch.sigmoid(logits) + eps)
+def gail_reward(logits, eps: float = 1e-3, form: str = "gail"):
+    """The policy's reward from D = sigmoid(logits) = P(expert).
+
+    "gail": r = -log(1 - D(b, a) + eps) (Algorithm 1, line 6), never below -log(1 + eps), about 0,
+    so it pays for every step survived whatever the policy does; "log_d": r = log(D + eps), never
+    above log(1 + eps), about 0, so it pays for ending episodes early; "logit": r = log D - log(1 - D),
+    the logit itself (AIRL's reward), of either sign."""
+    if form == "gail":
+        return -torch.log(1.0 - torch.sigmoid(logits) + eps)
+    if form == "log_d":
+        return torch.log(torch.sigmoid(logits) + eps)
+    if form == "logit":
+        return logits.clone()
+    raise ValueError(f"reward form {form!r}: expected gail, log_d or logit")
 
 
 def soft_labels(n: int, low: float, high: float, generator: torch.Generator | None = None):

@@ -80,7 +80,7 @@ class Losses(nn.Module):
         B = self.cfg.rollout.num_envs
         logit = model.disc(model.disc_features(b, db, both["obs_in"], detach_belief=True), both["act"])
         logit_ag, logit_ex = logit[:, :B], logit[:, B:]
-        reward = L.gail_reward(logit_ag.detach(), lc.reward_eps)
+        reward = L.gail_reward(logit_ag.detach(), lc.reward_eps, lc.reward_form)
         d_bce = L.disc_bce(logit_ag, logit_ex, lab_ag, lab_ex)
         acc_ag, acc_ex = L.disc_accuracy(logit_ag.detach(), logit_ex.detach())
         return d_bce, reward, {"disc_loss": d_bce.detach(), "disc_acc_agent": acc_ag, "disc_acc_expert": acc_ex,

@@ -337,7 +337,8 @@ def _discriminator(runs, tasks, algos) -> list[str]:
     if not lines:
         return []
     return (["", "The discriminator over the last 10% of each run's logged updates (mean over seeds): accuracy on "
-             "agent and on expert samples, the policy's mean reward -log(1 - D), and the policy's action std:", "",
+             "agent and on expert samples, the policy's mean reward from D "
+             "(-log(1 - D) with the default loss.reward_form), and the policy's action std:", "",
              "| task | algo | seeds | D accuracy, agent | D accuracy, expert | reward | policy std |",
              "|---|---|---|---|---|---|---|"] + lines)
 
