@@ -130,7 +130,7 @@ def test_the_aggregate_prefers_fewer_tasks_with_two_seeds_to_more_with_one(tmp_p
         _run(tmp_path, algo, "Humanoid-P", 1, 1100)
     agg = write_paper_tables([tmp_path], tmp_path / "tables2", "cmd").read_text().split("## Aggregate")[1]
     assert "Over the 6 tasks bmil, gail all have two or more runs on (" in agg
-    assert "runs not counted" not in agg
+    assert "runs not counted" not in agg and "The same on every task" not in agg
     # a third seed on one task waits for the others: not counted, and said so
     _run(tmp_path, "bmil", "Hopper-P", 2, 5000)
     agg3 = write_paper_tables([tmp_path], tmp_path / "tables3", "cmd").read_text().split("## Aggregate")[1]
@@ -165,7 +165,7 @@ def test_the_aggregate_finds_the_tasks_a_group_of_methods_shares(tmp_path):
     _run(tmp_path, "gail-rr", "Humanoid-P", 0, 1000)
     agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
     assert "Over the 2 tasks bmil, gail-rf, gail all have two or more runs on (Inv.DoublePend., Hopper):" in agg
-    assert "gail-rr (runs on Humanoid)." in agg
+    assert "gail-rr (runs on Humanoid)." in agg and "The same on every task" not in agg  # no method has all four
 
 
 def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
@@ -182,6 +182,34 @@ def test_bootstrap_intervals_do_not_depend_on_numpys_global_stream():
     # a method's interval is its own: the same without the method before it
     _, alone = interval_estimates({"b": scores["b"]}, iqm, reps=500)
     assert alone["b"].ravel().tolist() == got[0]["b"]
+
+
+def test_a_block_without_a_task_comes_with_the_aggregate_over_every_task(tmp_path):
+    """Five tasks with three methods outweigh six with two: the first table then leaves out the task
+    the late method has not reached, and a second one covers all six for the two that have it."""
+    tasks = ("InvertedDoublePendulum-P", "Hopper-P", "Walker2d-P", "HalfCheetah-P", "Ant-P", "Humanoid-P")
+    for task in tasks:
+        for seed in (0, 1, 2):
+            _run(tmp_path, "bmil", task, seed, 3000 if task == "Humanoid-P" else 1000 + 100 * seed)
+            _run(tmp_path, "gail", task, seed, 300)
+        if task != "Humanoid-P":
+            for seed in (0, 1):
+                _run(tmp_path, "gail-rr", task, seed, 200)
+    agg = write_paper_tables([tmp_path], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
+    first, second = agg.split("## ")[0].split("The same on every task")
+    assert "Over the 5 tasks bmil, gail-rr, gail all have two or more runs on (" in first
+    assert "Humanoid" not in first and "| gail-rr | 2 |" in first
+    assert "(gail-rr left out):" in second and "| gail-rr |" not in second
+    assert "Over the 6 tasks bmil, gail all have two or more runs on (" in second and "Humanoid" in second
+    # bmil's IQM on each: its Humanoid-P seeds (3000) are trimmed, but they move the middle half up
+    bmil = np.array([[1000 + 100 * s] * 5 + [3000] for s in (0, 1, 2)]) / 3356.0  # (seeds, tasks)
+    assert f"| bmil | 3 | {metrics.aggregate_iqm(bmil[:, :5]):.2f} |" in first  # 0.33
+    assert f"| bmil | 3 | {metrics.aggregate_iqm(bmil):.2f} |" in second  # 0.34
+    rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
+    first, second = rep.split("![aggregate]")[0].split("The same over all 6 tasks where a method has two or more runs (")
+    assert "over the 5 tasks where bmil, gail, gail-rr all have two or more runs" in first
+    assert "(gail-rr left out):" in second and "| gail-rr |" not in second
+    assert "| bmil | 3 |" in second and "| gail | 3 |" in second
 
 
 def test_one_run_per_task_gets_no_interval_in_either_aggregate(tmp_path):

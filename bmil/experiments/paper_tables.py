@@ -25,7 +25,8 @@ from bmil.algos.config import RunConfig
 from bmil.envs import TASKS, parse_task
 from bmil.experiments.diagnostics import run_diagnostics
 from bmil.experiments.plots import band, finite_series
-from bmil.experiments.report import _metrics, collect, interval_estimates, interval_text, shared_block, uncounted
+from bmil.experiments.report import (_metrics, collect, every_task_block, interval_estimates, interval_text, shared_block,
+                                     uncounted)
 from bmil.utils.io import git_commit
 
 # the paper's row order and names
@@ -220,14 +221,8 @@ def _gaps(table_runs: dict, scores: dict, fails: dict) -> list[str]:
     return out
 
 
-def _iqm(scores: dict, out: Path) -> list[str]:
-    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs,
-    on the block of methods x tasks that `report.shared_block` picks (the one report.md's aggregate
-    uses too); the methods it leaves out are named with the tasks they have runs on."""
-    ran = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
-    block = shared_block({a: scores[a] for a in ran}, [t for t, _ in ROWS])
-    if block is None:
-        return ["Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)."]
+def _iqm_table(scores: dict, block: tuple) -> list[str]:
+    """The IQM table of one `report.shared_block` block, with its heading."""
     tasks, algos, seeds, min_runs = block
     from rliable import metrics
 
@@ -244,9 +239,30 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     if cut := uncounted(scores, tasks, seeds):
         lines += ["", "Each method counts as many runs on every task as it has on its fewest (rliable scores a "
                   f"runs x tasks matrix), its lowest seeds first; runs not counted here: {', '.join(cut)}."]
-    few = [f"{a} (runs on {', '.join(names[t] for t in ran[a])})" for a in ran if a not in algos]
-    return lines + (["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
-                    if few else [])
+    return lines
+
+
+def _iqm(scores: dict, out: Path) -> list[str]:
+    """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs,
+    on the block of methods x tasks that `report.shared_block` picks (the one report.md's aggregate
+    uses too); the methods it leaves out are named with the tasks they have runs on. Where that block
+    leaves out a task, a second table covers every task (`report.every_task_block`)."""
+    ran = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
+    order = [t for t, _ in ROWS]
+    block = shared_block({a: scores[a] for a in ran}, order)
+    if block is None:
+        return ["Not enough finished runs for the aggregate (at least 3 runs per method on the shared tasks)."]
+    lines = _iqm_table(scores, block)
+    names = dict(ROWS)
+    few = [f"{a} (runs on {', '.join(names[t] for t in ran[a])})" for a in ran if a not in block[1]]
+    if few:
+        lines += ["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
+    full = every_task_block({a: scores[a] for a in ran}, order, block)
+    if full is not None:
+        lines += ["", f"The same on every task with two or more runs of a method, for the methods that have them "
+                  f"on each ({', '.join(a for a in block[1] if a not in full[1])} left out):", ""]
+        lines += _iqm_table(scores, full)
+    return lines
 
 
 def _figure(table_runs: dict, out: Path) -> Path:

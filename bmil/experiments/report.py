@@ -427,6 +427,19 @@ def shared_block(scores: dict, tasks: list) -> tuple | None:
     return None
 
 
+def every_task_block(scores: dict, tasks: list, block: tuple) -> tuple | None:
+    """Where `block` (from `shared_block`) leaves out a task on which one of its methods has two or more
+    runs: the block over its tasks and all such tasks, of its methods with two or more runs on each, so
+    that an aggregate does not look better or worse only because a late method's missing runs took a
+    task out of it. None where `block` leaves out no such task or none of its methods has runs on each."""
+    members = block[1]
+    every = [t for t in tasks if t in block[0] or any(len(scores[a].get(t, ())) >= 2 for a in members)]
+    complete = {a: scores[a] for a in members if all(len(scores[a].get(t, ())) >= 2 for t in every)}
+    if set(every) <= set(block[0]) or not complete:
+        return None
+    return shared_block(complete, every)
+
+
 def uncounted(scores: dict, tasks: list, per_task: dict) -> list[str]:
     """"method n" for each method of a `shared_block` block with n finished runs on its tasks that the
     aggregate does not count: rliable scores a runs x tasks matrix, so runs beyond a method's fewest wait."""
@@ -441,6 +454,7 @@ def _aggregate(finals, tasks, algos, out: Path):
     block = shared_block(scores, tasks)
     if block is None:
         return None
+    full = every_task_block(scores, tasks, block)
     tasks, members, per_task, min_runs = block
     import matplotlib
 
@@ -448,9 +462,17 @@ def _aggregate(finals, tasks, algos, out: Path):
     import matplotlib.pyplot as plt
     from rliable import metrics, plot_utils
 
-    score = {a: np.array([scores[a][t][:per_task[a]] for t in tasks]).T for a in members}  # (runs, tasks)
     funcs = {"IQM": metrics.aggregate_iqm, "Mean": metrics.aggregate_mean, "Median": metrics.aggregate_median}
-    points, cis = interval_estimates(score, lambda x: np.array([f(x) for f in funcs.values()]))
+
+    def estimates(tasks, members, per_task):
+        score = {a: np.array([scores[a][t][:per_task[a]] for t in tasks]).T for a in members}  # (runs, tasks)
+        return interval_estimates(score, lambda x: np.array([f(x) for f in funcs.values()]))
+
+    def table(points, cis, members):
+        return {a: {m: (float(points[a][i]), float(cis[a][0][i]), float(cis[a][1][i])) for i, m in enumerate(funcs)}
+                for a in members}
+
+    points, cis = estimates(tasks, members, per_task)
     # rliable would draw a zero-width bar for one run per task; the label says why there is none
     label = {a: a if per_task[a] > 1 else f"{a} (no interval)" for a in members}
     fig, _ = plot_utils.plot_interval_estimates({label[a]: points[a] for a in members},
@@ -461,10 +483,13 @@ def _aggregate(finals, tasks, algos, out: Path):
     path = out / "aggregate.png"
     fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)
-    rows = {a: {m: (float(points[a][i]), float(cis[a][0][i]), float(cis[a][1][i])) for i, m in enumerate(funcs)}
-            for a in members}
     left = [a for a in algos if a not in members and any(len(v) for v in scores[a].values())]
-    return rows, per_task, path, tasks, min_runs, left, uncounted(scores, tasks, per_task)
+    if full is not None:
+        full_tasks, full_members, full_per_task, _ = full
+        full = (table(*estimates(full_tasks, full_members, full_per_task), full_members), full_per_task, full_tasks,
+                [a for a in members if a not in full_members], uncounted(scores, full_tasks, full_per_task))
+    return (table(points, cis, members), per_task, path, tasks, min_runs, left, uncounted(scores, tasks, per_task),
+            full)
 
 
 def interval_text(lo: float, hi: float, runs_per_task: int) -> str:
@@ -542,19 +567,29 @@ def write_report(paths: list[str | Path], out: str | Path, commit: str | None = 
         lines += ["Skipped: the aggregate needs at least 3 runs of a method on the tasks it shares with the others.",
                   ""]
     else:
-        rows, per_task, agg, shared, min_runs, left, cut = aggregate
+        rows, per_task, agg, shared, min_runs, left, cut, full = aggregate
+
+        def table(rows, per_task):
+            return ["| algo | runs per task | IQM | Mean | Median |", "|---|---|---|---|---|"] + [
+                f"| {a} | {per_task[a]} | " + " | ".join(f"{p:.2f} {interval_text(lo, hi, per_task[a])}"
+                                                      for p, lo, hi in m.values()) + " |" for a, m in rows.items()]
+
         lines += [f"Expert-normalized final scores over the {len(shared)} task{'s' if len(shared) > 1 else ''} where "
                   f"{', '.join(rows)} {'all have' if len(rows) > 1 else 'has'} {'two or more ' if min_runs > 1 else ''}"
                   f"runs ({', '.join(shared)}), each method with as many runs per task as its fewest on them, with 95% "
-                  "stratified-bootstrap confidence intervals (rliable; none where a method has one run per task).", "",
-                  "| algo | runs per task | IQM | Mean | Median |", "|---|---|---|---|---|"]
-        for a, m in rows.items():
-            lines.append(f"| {a} | {per_task[a]} | " + " | ".join(f"{p:.2f} {interval_text(lo, hi, per_task[a])}"
-                                                                for p, lo, hi in m.values()) + " |")
+                  "stratified-bootstrap confidence intervals (rliable; none where a method has one run per task).", ""]
+        lines += table(rows, per_task)
         if cut:
             lines += ["", f"Runs not counted here: {', '.join(cut)}."]
         if left:
             lines += ["", f"Left out, with too few runs on those tasks: {', '.join(left)}."]
+        if full is not None:
+            full_rows, full_per_task, full_tasks, dropped, full_cut = full
+            lines += ["", f"The same over all {len(full_tasks)} tasks where a method has two or more runs "
+                      f"({', '.join(full_tasks)}), for the methods with two or more runs on each ({', '.join(dropped)} "
+                      "left out):", ""] + table(full_rows, full_per_task)
+            if full_cut:
+                lines += ["", f"Runs not counted here: {', '.join(full_cut)}."]
         lines += ["", f"![aggregate]({agg.name})", ""]
     probes = [r for r in runs if r["probe"] is not None]
     if probes:
