@@ -132,6 +132,12 @@ def test_reward_forms_have_their_signs():
     assert (logit[:2] < 0).all() and (logit[3:] > 0).all()
     for r in (gail, log_d, logit):  # each rises with D
         assert (r.diff() > 0).all()
+    far = torch.tensor([-100.0, 100.0])  # a saturated D: finite, and the bounded forms within +-log(eps)
+    for f in ("gail", "log_d", "logit"):
+        r = L.gail_reward(far, 1e-3, f)
+        assert torch.isfinite(r).all() and r[1] > r[0]
+        if f != "logit":
+            assert r.abs().max() <= -np.log(1e-3) + 1e-4
     with pytest.raises(ValueError, match="gail, log_d or logit"):
         L.gail_reward(logits, 1e-3, "airl")
 

@@ -206,7 +206,7 @@ def test_a_block_without_a_task_comes_with_the_aggregate_over_every_task(tmp_pat
     assert f"| bmil | 3 | {metrics.aggregate_iqm(bmil[:, :5]):.2f} |" in first  # 0.33
     assert f"| bmil | 3 | {metrics.aggregate_iqm(bmil):.2f} |" in second  # 0.34
     rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
-    first, second = rep.split("![aggregate]")[0].split("The same over all 6 tasks where a method has two or more runs (")
+    first, second = rep.split("![aggregate]")[0].split("The same over all 6 tasks where one of these methods has two or more runs (")
     assert "over the 5 tasks where bmil, gail, gail-rr all have two or more runs" in first
     assert "(gail-rr left out):" in second and "| gail-rr |" not in second
     assert "| bmil | 3 |" in second and "| gail | 3 |" in second

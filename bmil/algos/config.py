@@ -89,7 +89,7 @@ class LossConfig:
     reward_eps: float = F(1e-3, gt=0)  # r = -log(1 - D + eps) (reward_form "gail"; "log_d": log(D + eps))
     # The reward's form (losses.gail_reward): "gail", -log(1 - D + eps) >= -log(1 + eps), about 0, the
     # paper's, which pays for every step survived; "log_d", log(D + eps) <= log(1 + eps); "logit",
-    # log D - log(1 - D), of either sign
+    # log D - log(1 - D), of either sign, unbounded (D's logit itself; reward_eps does not apply)
     reward_form: Literal["gail", "log_d", "logit"] = "gail"
     disc_coef: float = F(0.2, ge=0)
     agent_label: tuple[float, float] = F((0.0, 0.2), ge=0, le=1)  # soft labels, redrawn every iteration

@@ -246,7 +246,9 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     """rliable IQM of expert-normalized scores over tasks and seeds, with 95% stratified-bootstrap CIs,
     on the block of methods x tasks that `report.shared_block` picks (the one report.md's aggregate
     uses too); the methods it leaves out are named with the tasks they have runs on. Where that block
-    leaves out a task, a second table covers every task (`report.every_task_block`)."""
+    leaves out a task on which one of its methods has two or more runs, a second table covers those
+    tasks too, for the methods with two or more runs on each (`report.every_task_block`; none where no
+    method has them on each)."""
     ran = {a: [t for t, _ in ROWS if t in scores[a]] for a in ALGOS if a in scores}
     order = [t for t, _ in ROWS]
     block = shared_block({a: scores[a] for a in ran}, order)
@@ -259,8 +261,8 @@ def _iqm(scores: dict, out: Path) -> list[str]:
         lines += ["", f"Left out, with too few runs on those tasks to share the aggregate: {'; '.join(few)}."]
     full = every_task_block({a: scores[a] for a in ran}, order, block)
     if full is not None:
-        lines += ["", f"The same on every task with two or more runs of a method, for the methods that have them "
-                  f"on each ({', '.join(a for a in block[1] if a not in full[1])} left out):", ""]
+        lines += ["", f"The same on every task where one of these methods has two or more runs, for those that have "
+                  f"them on each ({', '.join(a for a in block[1] if a not in full[1])} left out):", ""]
         lines += _iqm_table(scores, full)
     return lines
 

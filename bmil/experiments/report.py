@@ -585,8 +585,8 @@ def write_report(paths: list[str | Path], out: str | Path, commit: str | None = 
             lines += ["", f"Left out, with too few runs on those tasks: {', '.join(left)}."]
         if full is not None:
             full_rows, full_per_task, full_tasks, dropped, full_cut = full
-            lines += ["", f"The same over all {len(full_tasks)} tasks where a method has two or more runs "
-                      f"({', '.join(full_tasks)}), for the methods with two or more runs on each ({', '.join(dropped)} "
+            lines += ["", f"The same over all {len(full_tasks)} tasks where one of these methods has two or more runs "
+                      f"({', '.join(full_tasks)}), for those with two or more runs on each ({', '.join(dropped)} "
                       "left out):", ""] + table(full_rows, full_per_task)
             if full_cut:
                 lines += ["", f"Runs not counted here: {', '.join(full_cut)}."]

@@ -50,6 +50,9 @@ e = json.load(open(sys.argv[1]))
 if e["train_steps"] >= int(sys.argv[2]) or e["return_mean"] < 2400:
     sys.exit(f"the expert never passed the stop checks ({e['return_mean']:.0f} on 20 episodes at "
              f"{e['train_steps']} steps): no demonstrations recorded")
+if e["return_mean"] > 2700:  # Ant's return jumps between checks: the shipped expert stopped at 3318
+    print(f"warning: this expert scores {e['return_mean']:.0f}, well above 2400; the runs below then "
+          "ask less of a weaker expert than intended", file=sys.stderr)
 PY
 mkdir -p "$RUNS"
 [ -f "$DEMOS" ] || bmil demos record Ant --policy "$EXPERT" --episodes 50 --stochastic --out "$DEMOS"
