@@ -202,7 +202,7 @@ def test_a_block_without_a_task_comes_with_the_aggregate_over_every_task(tmp_pat
     assert "(gail-rr left out):" in second and "| gail-rr |" not in second
     assert "Over the 6 tasks bmil, gail all have two or more runs on (" in second and "Humanoid" in second
     # bmil's IQM on each: its Humanoid-P seeds (3000) are trimmed, but they move the middle half up
-    bmil = np.array([[1000 + 100 * s] * 5 + [3000] for s in (0, 1, 2)]) / 3356.0  # (seeds, tasks)
+    bmil = np.array([[1000 + 100 * s] * 5 + [3000] for s in (0, 1, 2)]) / 3356.0  # (seeds, tasks); 3356 is _run's expert return
     assert f"| bmil | 3 | {metrics.aggregate_iqm(bmil[:, :5]):.2f} |" in first  # 0.33
     assert f"| bmil | 3 | {metrics.aggregate_iqm(bmil):.2f} |" in second  # 0.34
     rep = write_report([tmp_path], tmp_path / "report").read_text().split("## Aggregate over tasks")[1]
