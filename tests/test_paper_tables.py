@@ -64,8 +64,9 @@ def test_cells_give_mean_std_the_paper_and_the_gap_in_seed_stds(tables):
         in text
     # the final-evaluation tables read final_return_mean (each run's last-1% figure + 10 here)
     assert "| Hopper | - (955) | 2610 +- 100 (2164, +4.5 sd) [n=3] | 2210 +- 200 (2665 +- 70, -2.3 sd) [n=3] |" in text
-    # the changed-config and short runs are left out, so InvertedDoublePendulum has its two plain seeds only
-    assert "9305 +- 7 (9104 +- 134, +28.4 sd) [n=2]" in text
+    # the changed-config and short runs are left out, so InvertedDoublePendulum has its two plain seeds only;
+    # their std of 7 is below the paper's 134, so the gap is (9305 - 9104) / 134, not / 7 (+28.4 sd)
+    assert "9305 +- 7 (9104 +- 134, +1.5 sd) [n=2]" in text
     assert "13 finished runs; 11 of them at the paper's budget" in text
 
 

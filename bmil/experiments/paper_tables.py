@@ -110,9 +110,12 @@ def _cell(vals: np.ndarray, paper: float | None, paper_sd: float | None = None) 
         return f"- ({theirs})" if paper is not None else "-"
     mean, sd = vals.mean(), vals.std(ddof=1) if len(vals) > 1 else float("nan")
     ours = f"{mean:.0f} +- {sd:.0f}" if len(vals) > 1 else f"{mean:.0f}"
+    # Three seeds can land within a few points of each other (a task at the expert's ceiling), and a gap
+    # over that std alone reads as hundreds of sd; the paper's own spread, where it gives one, bounds it.
+    scale = max(sd, paper_sd) if paper_sd is not None and len(vals) > 1 else sd
     gap = ""
-    if paper is not None and len(vals) > 1 and sd > 0:
-        gap = f", {(mean - paper) / sd:+.1f} sd"
+    if paper is not None and len(vals) > 1 and scale > 0:
+        gap = f", {(mean - paper) / scale:+.1f} sd"
     return f"{ours} ({theirs}{gap}) [n={len(vals)}]" if paper is not None else f"{ours} [n={len(vals)}]"
 
 
@@ -316,9 +319,10 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str, c
              f"{len(ALGOS) * len(ROWS) * 3} (the paper's five methods on its six tasks, 3 seeds each).", "",
              "Each cell: ours, mean +- std over seeds (sample std), then in brackets the paper's number (5 seeds, "
              "10M paper timesteps = 7.5M agent steps) and the gap in units of our seeds' std, and `[n=...]` our "
-             "seed count. With 3 seeds that std is itself rough (its 95% interval runs from about 0.5 to 6 times "
-             "the value), so a gap of a few sd is a hint to look, not a test; the paper gives its spread over its "
-             "5 seeds for BMIL only, shown beside its mean.", ""]
+             "seed count. The paper gives its spread over its 5 seeds for BMIL only, shown beside its mean; "
+             "there the gap is in units of the larger of the two stds. With 3 seeds our std is itself rough "
+             "(its 95% interval runs from about 0.5 to 6 times the value), so a gap of a few sd is a hint to "
+             "look, not a test.", ""]
     for stat, (key, what) in STATS.items():
         title = "Tables with the paper's metric" if stat == "paper" else "Tables with the final evaluation"
         lines += [f"## {title}", "", f"Statistic: {what}.", "",
