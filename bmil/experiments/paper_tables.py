@@ -112,7 +112,7 @@ def _cell(vals: np.ndarray, paper: float | None, paper_sd: float | None = None) 
     ours = f"{mean:.0f} +- {sd:.0f}" if len(vals) > 1 else f"{mean:.0f}"
     # Three seeds can land within a few points of each other (a task at the expert's ceiling), and a gap
     # over that std alone reads as hundreds of sd; the paper's own spread, where it gives one, bounds it.
-    scale = max(sd, paper_sd) if paper_sd is not None and len(vals) > 1 else sd
+    scale = sd if paper_sd is None else max(sd, paper_sd)
     gap = ""
     if paper is not None and len(vals) > 1 and scale > 0:
         gap = f", {(mean - paper) / scale:+.1f} sd"
