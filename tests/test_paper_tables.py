@@ -17,7 +17,8 @@ PAPER = 7_500_000
 
 
 def _run(root, algo, task, seed, last1pct, *, expert=3356.0, budget=PAPER, acc=(0.8, 0.85), change=None):
-    """A finished run folder: config, summary and a metrics log whose D accuracies are constant."""
+    """A finished run folder: config, summary and a metrics log whose D accuracies are constant. Its
+    hours are 1 + seed, so a cell of seeds 0-2 averages 2.00 and one of seeds 0-1, 1.50."""
     d = root / algo / task / f"seed{seed}"
     d.mkdir(parents=True)
     cfg = make_config(algo, task, seed, timesteps=budget)
@@ -27,7 +28,7 @@ def _run(root, algo, task, seed, last1pct, *, expert=3356.0, budget=PAPER, acc=(
     (d / "summary.json").write_text(json.dumps({
         "algo": algo, "task": task, "seed": seed, "agent_steps": budget, "final_return_mean": last1pct + 10,
         "final_return_std": 5.0, "eval_episodes": 50, "final_return_deterministic_mean": last1pct,
-        "expert_return": expert, "paper_return_last1pct": last1pct}))
+        "expert_return": expert, "paper_return_last1pct": last1pct, "train_seconds": 3600.0 * (1 + seed)}))
     steps = np.linspace(budget / 30, budget, 30).astype(int)
     rows = ["agent_steps,paper_return,disc_acc_agent,disc_acc_expert,policy_std,gail_reward,eval_return_stochastic"]
     rows += [f"{s},{last1pct * (i + 1) / 30:.1f},{acc[0]},{acc[1]},0.3,0.4,{last1pct * (i + 1) / 30 if i % 5 == 4 else ''}"
@@ -100,6 +101,16 @@ def test_gaps_name_the_task_the_reasons_and_each_runs_discriminator(tables):
     assert "| bmil | 2 | 2400 | 2410 +- 5 (50) | 0.97 / 0.99 | 1.00 | 0.30 |" in gaps  # saturated all along
     assert "| bmil | 0 | 2000 | 2010 +- 5 (50) | 0.80 / 0.85 | 0.00 | 0.30 |" in gaps
     assert imread(out / "paper_curves.png").shape[:2] == (720, 1350)  # the six panels' figure, 15 x 8 in at 90 dpi
+
+
+def test_compute_gives_hours_per_cell_and_what_two_more_seeds_would_take(tables):
+    compute = tables[0].split("## Compute")[1].split("##")[0]
+    assert "| Hopper | 2.00 [n=3] | 2.00 [n=3] | - | 2.00 [n=3] | - |" in compute
+    assert "| Inv.DoublePend. | 1.50 [n=2] | - | - | - | - |" in compute
+    # 3 Hopper cells of 1 + 2 + 3 hours and InvertedDoublePendulum's 1 + 2; two more seeds at each cell's
+    # mean: 2 * (3 * 2.00 + 1.50); the left-out runs count in neither
+    assert "The 11 timed runs took 21.0 run-hours." in compute
+    assert "about 15 run-hours at these means; the 26 cells without timed runs are not counted." in compute
 
 
 def test_a_method_started_on_one_task_is_left_out_of_the_aggregate_not_shrinking_it(tmp_path):
@@ -223,7 +234,7 @@ def test_one_run_per_task_gets_no_interval_in_either_aggregate(tmp_path):
         _run(grid, "gail", task, 0, 300)
         _run(only, "gail", task, 0, 300)
     # paper-tables: a method with one run per task does not join a block whose others have an interval
-    agg = write_paper_tables([grid], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1]
+    agg = write_paper_tables([grid], tmp_path / "tables", "cmd").read_text().split("## Aggregate")[1].split("\n## ")[0]
     lo, hi = (float(x) for x in agg.split("| bmil | 3 | 0.66 | [")[1].split("]")[0].split(", "))
     assert lo < 0.66 < hi
     assert "| gail |" not in agg and "Left out, with too few runs on those tasks to share the aggregate: gail" in agg

@@ -270,6 +270,28 @@ def _iqm(scores: dict, out: Path) -> list[str]:
     return lines
 
 
+def _compute(cells: dict) -> list[str]:
+    """Hours per run by cell (``train_seconds``: the update loop's wall-clock, without the periodic and
+    final evaluations), and what two more seeds of every cell with runs would take at those means."""
+    hours = {k: _values(ss, "train_seconds") / 3600 for k, ss in cells.items()}
+    lines = ["| task | " + " | ".join(ALGOS) + " |", "|---|" + "---|" * len(ALGOS)]
+    for task, name in ROWS:
+        lines.append(f"| {name} | " + " | ".join(
+            f"{h.mean():.2f} [n={len(h)}]" if len(h := hours.get((task, a), np.array([]))) else "-"
+            for a in ALGOS) + " |")
+    timed = [h for h in hours.values() if len(h)]  # summaries older than train_seconds have none
+    if not timed:
+        return []
+    runs, total, more = sum(map(len, timed)), sum(h.sum() for h in timed), 2 * sum(h.mean() for h in timed)
+    empty = len(ALGOS) * len(ROWS) - len(timed)
+    left = {0: ".", 1: "; the one cell without timed runs is not counted."}.get(
+        empty, f"; the {empty} cells without timed runs are not counted.")
+    lines += ["", f"The {runs} timed runs took {total:.1f} run-hours. Two more seeds of each of the {len(timed)} "
+              f"cells with runs (the paper's seeds 3 and 4) would take about {more:.0f} run-hours at these "
+              f"means{left}"]
+    return lines
+
+
 def _figure(table_runs: dict, out: Path) -> Path:
     """Six panels like the paper's Figure 7: the paper's metric vs agent steps, mean and std over seeds
     of the smoothed curves, the seeds' raw curves faint behind."""
@@ -350,6 +372,10 @@ def write_paper_tables(paths: list[str | Path], out: str | Path, command: str, c
     lines += ["## Learning curves", "", "The paper's metric vs agent steps; lines are the mean over seeds of curves "
               "smoothed over 5% of each run, bands one std, each seed's raw curve faint behind.", "",
               f"![learning curves]({fig.name})", ""]
+    if compute := _compute(cells):
+        lines += ["## Compute", "", "Hours per run (`train_seconds` in its summary.json: the update loop's wall-clock, "
+                  "without the periodic and final evaluations), mean over the cell's seeds, on the machines the runs "
+                  "had (a summary does not say what else shared the machine):", ""] + compute + [""]
     here = f"{Path.cwd()}/"  # run folders as the command line named them: the file is committed
     if left_out:
         lines += ["## Runs left out of the tables", ""] + [f"- {m.replace(here, '')}" for m in sorted(left_out)] + [""]
