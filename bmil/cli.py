@@ -121,6 +121,9 @@ def cmd_expert_eval(args) -> None:
     else:
         note = f" (committed table: {committed:.1f})" if committed is not None else ""
         print(f"{loaded.task}: {res['return_mean']:.1f} +- {res['return_std']:.1f} over {args.episodes} episodes{note}")
+        if res["reward_terms"]:
+            print("reward terms, mean per episode: "
+                  + ", ".join(f"{k.removeprefix('reward_')} {v:.1f}" for k, v in res["reward_terms"].items()))
 
 
 def cmd_expert_table(args) -> None:

@@ -93,6 +93,21 @@ def test_expert_eval_of_a_run_policy(tmp_path):
     assert rc != 0 and "no policy at" in err
 
 
+def test_expert_eval_splits_the_return_into_its_reward_terms():
+    """`bmil expert eval` gives the reward_* terms of the info, as `bmil eval` does: for the shipped
+    Hopper expert, survive + forward - control add up to the return, 1 per healthy step."""
+    out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "eval", "Hopper", "--episodes", "2", "--json"],
+                         capture_output=True, text=True, check=True).stdout
+    res = json.loads(out[out.index("{"):])
+    terms = res["reward_terms"]
+    assert {"reward_forward", "reward_ctrl", "reward_survive"} <= set(terms) and terms["reward_ctrl"] < 0
+    assert 0 < terms["reward_survive"] <= res["length_mean"] and terms["reward_forward"] > 0
+    assert sum(terms.values()) == pytest.approx(res["return_mean"], rel=1e-6, abs=1e-6)
+    text = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "eval", "Hopper", "--episodes", "1"],
+                          capture_output=True, text=True, check=True).stdout
+    assert "reward terms, mean per episode: " in text and "survive " in text
+
+
 def test_committed_expert_table_is_current():
     """docs/experts.md carries exactly what `bmil expert table` prints from the shipped expert.json files."""
     out = subprocess.run([sys.executable, "-m", "bmil.cli", "expert", "table"], capture_output=True, text=True,

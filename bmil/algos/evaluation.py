@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bmil.algos.policy import BMILPolicy
-from bmil.envs import make_env
+from bmil.envs import make_env, reward_terms
 
 
 def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bool, seed: int = 10_000,
@@ -42,9 +42,8 @@ def run_episodes(policy: BMILPolicy, task: str, episodes: int, deterministic: bo
                 record(i, feats[i], infos[i], envs[i])
             at_bound += int(np.count_nonzero((acts[i] <= space.low) | (acts[i] >= space.high)))
             o, r, term, trunc, infos[i] = envs[i].step(acts[i])
-            for k, v in infos[i].items():
-                if k.startswith("reward_") and np.ndim(v) == 0:
-                    terms.setdefault(k, np.zeros(episodes))[i] += float(v)
+            for k, v in reward_terms(infos[i]).items():
+                terms.setdefault(k, np.zeros(episodes))[i] += v
             obs[i] = o
             rets[i] += r
             lens[i] += 1

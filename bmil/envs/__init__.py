@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from bmil.envs.make import make_env, make_partial
+from bmil.envs.make import make_env, make_partial, reward_terms
 from bmil.envs.tasks import (ENVPOOL_TASKS, PAPER_TASKS, TASKS, VIEWS, ObservationInfo, TaskSpec, View, check_task,
                              env_id, observation_blocks, observation_info, parse_task, parse_view, run_folder,
                              task_mask)
@@ -29,4 +29,5 @@ def register_all() -> None:
 
 __all__ = ["BACKENDS", "ENVPOOL_TASKS", "PAPER_TASKS", "TASKS", "VIEWS", "ObservationInfo", "TaskSpec", "View",
            "PartialObservation", "check_task", "env_id", "make_env", "make_partial", "make_vector_env", "run_folder",
-           "observation_blocks", "observation_info", "parse_task", "parse_view", "register_all", "task_mask"]
+           "observation_blocks", "observation_info", "parse_task", "parse_view", "register_all", "reward_terms",
+           "task_mask"]

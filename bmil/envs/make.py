@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 from bmil.envs.tasks import check_spaces, observation_blocks, parse_task, view_indices
 from bmil.envs.wrappers import PartialObservation
+
+
+def reward_terms(info: dict) -> dict[str, float]:
+    """The scalar ``reward_*`` entries of a step's info: Gymnasium's MuJoCo tasks split each step's
+    reward into them (``reward_forward``, ``reward_ctrl``, ``reward_survive``, ...), so a return can
+    be read as what it paid for."""
+    return {k: float(v) for k, v in info.items() if k.startswith("reward_") and np.ndim(v) == 0}
 
 
 def make_env(task: str, **kwargs) -> gym.Env:

@@ -32,7 +32,7 @@ import torch
 from tqdm import tqdm
 
 from bmil.data.record import LoadedPolicy, rollout_episodes
-from bmil.envs import check_task, make_env, parse_task
+from bmil.envs import check_task, make_env, parse_task, reward_terms
 from bmil.utils.io import ASSETS, atomic_write, git_commit, read_json, write_json
 
 # Stable-Baselines3 / sb3-contrib algorithms by name (RL Zoo's names), imported when used.
@@ -126,9 +126,10 @@ def expert_dir(task: str) -> Path:
 
 def evaluate_policy(policy, task: str, episodes: int, seed: int = 10_000, deterministic: bool = True):
     """Mean and std of the true return over `episodes` seeded episodes of any task name (a
-    Gymnasium id included); the policy reads the task's view and follows SB3's predict protocol."""
+    Gymnasium id included); the policy reads the task's view and follows SB3's predict protocol.
+    ``reward_terms``: the mean per episode of each ``reward_*`` term of the info, as `bmil eval` gives."""
     env = make_env(task)
-    returns, lengths = [], []
+    returns, lengths, terms = [], [], {}
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         done, ret, n = False, 0.0, 0
@@ -136,7 +137,9 @@ def evaluate_policy(policy, task: str, episodes: int, seed: int = 10_000, determ
         while not done:
             act, state = policy.predict(obs, state=state, episode_start=start, deterministic=deterministic)
             start = np.zeros(1, bool)
-            obs, r, term, trunc, _ = env.step(act)
+            obs, r, term, trunc, info = env.step(act)
+            for k, v in reward_terms(info).items():
+                terms[k] = terms.get(k, 0.0) + v
             ret += float(r)
             n += 1
             done = term or trunc
@@ -144,7 +147,8 @@ def evaluate_policy(policy, task: str, episodes: int, seed: int = 10_000, determ
         lengths.append(n)
     env.close()
     return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-            "episodes": episodes, "length_mean": float(np.mean(lengths)), "returns": returns}
+            "episodes": episodes, "length_mean": float(np.mean(lengths)), "returns": returns,
+            "reward_terms": {k: v / episodes for k, v in terms.items()}}
 
 
 class _Checkpointer:
