@@ -44,7 +44,8 @@ def read(path):
 
 for task in tasks:
     env = make_env(task)
-    per_step = env.unwrapped._healthy_reward  # the survival pay per healthy step (Humanoid-v5 5, Ant-v5 1)
+    # the survival pay per healthy step (Humanoid-v5 5, Ant-v5 1); HalfCheetah has none
+    per_step = getattr(env.unwrapped, "_healthy_reward", np.nan)
     env.close()
     print(f"\n{task}-P (the expert on {task}), 10 deterministic episodes on seeds 20000-20009; "
           f"survive pays {per_step:g} per healthy step\n")
